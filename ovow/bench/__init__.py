@@ -1,0 +1,1 @@
+"""Metrics of the paper and the ``ovow bench`` runner."""

@@ -1,0 +1,1 @@
+"""Exporters ``Scene -> files``: MJCF, URDF, USD, and the collision hulls they share."""
