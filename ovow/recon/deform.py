@@ -1,0 +1,306 @@
+"""Deformable tracking: one template mesh, a global rigid pose plus per-vertex motion per frame.
+
+This is the CPU default in the role the paper gives Motion324 (section 3.2.2) and the
+decomposition of eq. 11: world mesh at frame t = ``poses[t]`` applied to ``vertices[t]``.
+
+Method (embedded deformation, fitted with torch autograd on the CPU):
+
+1. The template (watertight, object frame) is covered by ``n_nodes`` graph nodes
+   (farthest-point samples); every vertex follows its ``k`` nearest nodes with
+   normalised Gaussian weights, so the unknowns are ``n_nodes x 3`` node offsets, not
+   ``V x 3`` vertex offsets: smooth by construction and fast.
+2. Frame by frame, outward from the anchor frame in both directions (like the rigid
+   tracker, eq. 7), the previous frame's world mesh is deformed to the masked depth
+   points of the new frame. Each outer iteration fixes correspondences (ICP style):
+   observed point -> nearest deformed vertex (point-to-plane, robustly truncated) and
+   camera-facing vertex -> nearest observed point; the inner L-BFGS minimises
+   ``data + w_smooth * graph Laplacian(offsets) + w_temporal * |offsets|^2``.
+   The Laplacian regulariser is what carries the unseen side along with the seen one.
+3. The rigid part is split off by a Kabsch fit of the template to the deformed world
+   vertices, so ``poses[t]`` carries the global trajectory and ``vertices[t]`` (object
+   frame) only the shape change, with one topology for every frame.
+
+The zoom normalisation of eq. 2 (``rho`` = 0.65, ``L`` = 512) belongs to image-space
+backends (a neural mesh-sequence model gets crops of a fixed object-to-frame ratio);
+this backend works on back-projected depth, which needs no normalisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ovow.progress import progress
+from ovow.scene import Camera, Mesh, invert_se3
+
+
+@dataclass(frozen=True)
+class DeformConfig:
+    """Defaults of the deformable tracker (all overridable)."""
+
+    n_nodes: int = 200  #: graph nodes of the embedded deformation
+    k_nodes: int = 6  #: nodes that move each vertex
+    max_points: int = 3000  #: observed points per frame after subsampling
+    outer_iterations: int = 6  #: correspondence updates per frame
+    inner_iterations: int = 12  #: L-BFGS steps per correspondence set
+    w_smooth: float = 4.0  #: weight of the node-graph Laplacian of the offsets
+    w_temporal: float = 0.05  #: weight pulling node translations towards the constant-velocity prediction
+    w_temporal_rotation: float = 1.0  #: the same for node rotations (rad^2; m^2 for translations)
+    w_model_to_data: float = 0.5  #: weight of the visible-vertex -> observed-point term
+    truncate: float = 0.02  #: correspondences farther than this (m) are ignored
+    w_support: float = 1.0  #: weight keeping the resting contact patch on the support plane
+    contact_band: float = 0.005  #: template vertices this close (m) to the support are its contact patch
+    min_points: int = 50  #: below this many observed points a frame keeps the previous shape
+
+
+@dataclass(frozen=True)
+class DeformResult:
+    """Output of :func:`track_deformable`.
+
+    poses : (T, 4, 4) object-to-world rigid part per frame
+    vertices : (T, V, 3) object-frame vertices per frame (topology = template faces)
+    residual : (T,) median observed-point-to-surface distance (m); NaN where unobserved
+    """
+
+    poses: np.ndarray
+    vertices: np.ndarray
+    residual: np.ndarray
+
+
+def _farthest_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """Indices of ``n`` farthest-point samples of ``points`` (N, 3)."""
+    n = min(n, len(points))
+    rng = np.random.default_rng(seed)
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = rng.integers(len(points))
+    dist = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1))
+    return chosen
+
+
+def _node_graph(vertices: np.ndarray, cfg: DeformConfig):
+    """Node positions (N, 3), vertex->node indices and weights (V, k), node-node edges (E, 2)."""
+    from scipy.spatial import cKDTree
+
+    nodes = vertices[_farthest_points(vertices, cfg.n_nodes)]
+    tree = cKDTree(nodes)
+    k = min(cfg.k_nodes, len(nodes))
+    dist, idx = tree.query(vertices, k=k)
+    dist, idx = dist.reshape(len(vertices), k), idx.reshape(len(vertices), k)
+    # influence radius: the spacing of the nodes, so neighbouring nodes blend smoothly
+    spacing = np.median(tree.query(nodes, k=2)[0][:, 1]) if len(nodes) > 1 else 1.0
+    w = np.exp(-((dist / (1.5 * spacing)) ** 2))
+    w /= w.sum(axis=1, keepdims=True)
+    kn = min(8, len(nodes))
+    _, nbr = tree.query(nodes, k=kn)
+    nbr = nbr.reshape(len(nodes), kn)
+    edges = np.stack([np.repeat(np.arange(len(nodes)), kn - 1), nbr[:, 1:].ravel()], axis=1)
+    return nodes, idx, w, edges
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform minimising |R src + t - dst|^2."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
+
+
+def observed_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
+    """(N, 3) world points of the valid depth pixels inside ``mask`` (H, W) bool."""
+    v, u = np.nonzero(mask & (depth > 0))
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    pc = np.stack([x, y, z], axis=1)
+    return pc @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+
+
+def _rodrigues(r):
+    """(N, 3, 3) rotation matrices from (N, 3) axis-angle vectors (torch, differentiable at 0)."""
+    import torch
+
+    theta = torch.sqrt((r**2).sum(dim=1, keepdim=True) + 1e-18)[..., None]
+    zero = torch.zeros_like(r[:, 0])
+    kx, ky, kz = r[:, 0], r[:, 1], r[:, 2]
+    Kmat = torch.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], dim=1).reshape(-1, 3, 3) / theta
+    eye = torch.eye(3, dtype=r.dtype).expand_as(Kmat)
+    return eye + torch.sin(theta) * Kmat + (1 - torch.cos(theta)) * (Kmat @ Kmat)
+
+
+class _Graph:
+    """Embedded deformation graph over the rest shape (world frame at the anchor)."""
+
+    def __init__(self, rest: np.ndarray, faces: np.ndarray, cfg: DeformConfig):
+        import torch
+
+        nodes, nodes_idx, weights, edges = _node_graph(rest, cfg)
+        self.rest = torch.from_numpy(rest.copy())
+        self.g = torch.from_numpy(nodes.copy())
+        self.idx = torch.from_numpy(nodes_idx)
+        self.w = torch.from_numpy(weights)
+        self.e = torch.from_numpy(edges)
+        self.faces = faces
+        self.n_nodes = len(nodes)
+
+    def deform(self, rot, trans):
+        """World vertices for node rotations (N, 3) axis-angle and translations (N, 3)."""
+        R = _rodrigues(rot)
+        local = self.rest[:, None, :] - self.g[self.idx]  # (V, k, 3)
+        moved = (R[self.idx] @ local[..., None])[..., 0] + self.g[self.idx] + trans[self.idx]
+        return (self.w[..., None] * moved).sum(dim=1)
+
+    def regulariser(self, rot, trans):
+        """Sumner et al. 2007: each node's transform predicts its neighbours (stretch is penalised)."""
+        R = _rodrigues(rot)
+        j, k = self.e[:, 0], self.e[:, 1]
+        pred = (R[j] @ (self.g[k] - self.g[j])[..., None])[..., 0] + self.g[j] + trans[j]
+        return ((pred - self.g[k] - trans[k]) ** 2).sum(dim=1).mean()
+
+
+def _fit_frame(graph, state, points, cam_center, cfg, support=None, contact=None):
+    """Deform the graph from the predicted ``state`` (rot, trans) towards ``points`` (N, 3) world.
+
+    Returns the new state, world vertices (V, 3) and the median point-to-surface residual.
+    ``support`` is (normal (3,), offset) of the support plane; ``contact`` the indices of
+    vertices that rest on it. Nothing may sink below the plane, and the resting patch
+    stays on it: the unseen underside of an object lying on a table is known.
+    """
+    import torch
+    from scipy.spatial import cKDTree
+
+    rot = state[0].clone().requires_grad_(True)
+    trans = state[1].clone().requires_grad_(True)
+    prev_rot, prev_trans = state[0], state[1]
+    pts_t = torch.from_numpy(points)
+    pts_tree = cKDTree(points)
+    if support is not None:
+        n_sup = torch.tensor(support[0], dtype=torch.float64)
+        d_sup = float(support[1])
+        contact_t = torch.as_tensor(contact if contact is not None else [], dtype=torch.long)
+    opt = torch.optim.LBFGS([rot, trans], max_iter=cfg.inner_iterations, line_search_fn="strong_wolfe")
+    for _ in range(cfg.outer_iterations):
+        with torch.no_grad():
+            cur = graph.deform(rot, trans).numpy()
+        normals = _vertex_normals(cur, graph.faces)
+        # observed point -> nearest deformed vertex, point-to-plane along that vertex normal
+        d_pv, vi = cKDTree(cur).query(points)
+        keep = d_pv < cfg.truncate
+        vi_t = torch.from_numpy(vi[keep])
+        p_keep = pts_t[keep]
+        n_keep = torch.from_numpy(normals[vi[keep]])
+        # camera-facing vertex -> nearest observed point (the seen side must reach the data)
+        facing = np.einsum("ij,ij->i", normals, cam_center - cur) > 0
+        d_vp, pi = pts_tree.query(cur[facing])
+        close = d_vp < cfg.truncate
+        vis_t = torch.from_numpy(np.flatnonzero(facing)[close])
+        target_t = pts_t[torch.from_numpy(pi[close])]
+        n_data = max(int(keep.sum()), 1)
+        n_vis = max(int(close.sum()), 1)
+
+        def closure():
+            opt.zero_grad()
+            x = graph.deform(rot, trans)
+            plane = ((p_keep - x[vi_t]) * n_keep).sum(dim=1)
+            loss = (plane**2).sum() / n_data
+            loss = loss + cfg.w_model_to_data * ((x[vis_t] - target_t) ** 2).sum() / n_vis
+            loss = loss + cfg.w_smooth * graph.regulariser(rot, trans)
+            loss = loss + cfg.w_temporal * (((trans - prev_trans) ** 2).sum() + cfg.w_temporal_rotation * ((rot - prev_rot) ** 2).sum()) / graph.n_nodes
+            if support is not None:
+                height = x @ n_sup + d_sup
+                loss = loss + cfg.w_support * (torch.clamp(height, max=0.0) ** 2).mean()
+                if len(contact_t):
+                    loss = loss + cfg.w_support * (height[contact_t] ** 2).mean()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+    with torch.no_grad():
+        result = graph.deform(rot, trans).numpy()
+    residual = float(np.median(cKDTree(result).query(points)[0]))
+    return (rot.detach(), trans.detach()), result, residual
+
+
+def track_deformable(
+    seq,
+    camera: Camera,
+    masks: np.ndarray,
+    template: Mesh,
+    anchor: int,
+    pose_anchor: np.ndarray,
+    *,
+    support=None,
+    config: DeformConfig = DeformConfig(),
+) -> DeformResult:
+    """Track a deformable object through the video from its template at ``anchor``.
+
+    Parameters
+    ----------
+    seq : ovow.io.sequence.Sequence with depth (metres)
+    camera : ovow.Camera, (T) frames; world = the recon world
+    masks : (T, H, W) bool, this instance's mask per frame
+    template : watertight ovow.Mesh in the object frame, the shape at ``anchor``
+    anchor : frame index where the template was built
+    pose_anchor : (4, 4) object-to-world at ``anchor``
+    support : ovow.Ground the object rests on, in the recon world, or None
+    """
+    T = len(seq)
+    cfg = config
+    if masks.shape[0] != T:
+        raise ValueError(f"masks must be (T={T}, H, W), got {masks.shape}")
+    import torch
+
+    verts0 = template.vertices
+    world0 = verts0 @ pose_anchor[:3, :3].T + pose_anchor[:3, 3]
+    graph = _Graph(world0, template.faces, cfg)
+    rest_state = (torch.zeros((graph.n_nodes, 3), dtype=torch.float64),) * 2
+    states = {anchor: rest_state}
+    world = np.zeros((T, len(verts0), 3))
+    world[anchor] = world0
+    residual = np.full(T, np.nan)
+    plane = contact = None
+    if support is not None:
+        plane = (np.asarray(support.normal, np.float64), float(support.offset))
+        height0 = world0 @ plane[0] + plane[1]
+        contact = np.flatnonzero(height0 < cfg.contact_band)
+    rng = np.random.default_rng(0)
+    order = list(range(anchor + 1, T)) + list(range(anchor - 1, -1, -1))
+    for t in progress(order, "deformable tracking", total=len(order)):
+        prev = t - 1 if t > anchor else t + 1
+        frame = seq[t]
+        c2w = camera.camera_to_world(t)
+        pts = observed_points(frame.depth, masks[t], camera.K[t], c2w) if frame.depth is not None else np.zeros((0, 3))
+        if len(pts) > cfg.max_points:
+            pts = pts[rng.choice(len(pts), cfg.max_points, replace=False)]
+        if len(pts) < cfg.min_points:
+            states[t], world[t] = states[prev], world[prev]  # unobserved: hold the last shape (NaN residual)
+            continue
+        # constant-velocity prediction of the node translations, as in the rigid tracker
+        before = prev - 1 if t > anchor else prev + 1
+        guess = states[prev]
+        if before in states:
+            guess = (guess[0], 2 * guess[1] - states[before][1])
+        states[t], world[t], residual[t] = _fit_frame(graph, guess, pts, c2w[:3, 3], cfg, plane, contact)
+    poses = np.zeros((T, 4, 4))
+    local = np.zeros_like(world)
+    for t in range(T):
+        poses[t] = pose_anchor if t == anchor else _kabsch(verts0, world[t])
+        inv = invert_se3(poses[t])
+        local[t] = world[t] @ inv[:3, :3].T + inv[:3, 3]
+    return DeformResult(poses, local, residual)
