@@ -55,6 +55,10 @@ class ExportError(OvowError):
     """A scene could not be written in the requested format."""
 
 
+class AssemblyError(OvowError):
+    """Physics-grounded assembly (stage 4) could not place the scene on a ground plane."""
+
+
 class SimulationError(OvowError):
     """MuJoCo could not build or step the scene."""
 

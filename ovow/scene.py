@@ -78,7 +78,7 @@ def _check_shape(arr: np.ndarray | None, shape: tuple, name: str, problems: list
     """``shape`` may hold None for any size. Returns True when the shape matches."""
     if arr is None:
         return False
-    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         problems.append(f"{name} must be {want}, got {tuple(arr.shape)}")
         return False
@@ -93,8 +93,8 @@ def _check_finite(arr: np.ndarray | None, name: str, problems: list[str]) -> Non
 
 def _check_se3(poses: np.ndarray, name: str, problems: list[str]) -> None:
     """Rotation blocks orthonormal with det +1, last row [0, 0, 0, 1]."""
-    if not np.isfinite(poses).all():
-        return  # already reported
+    if not poses.size or not np.isfinite(poses).all():
+        return  # already reported (no frames, or non-finite values)
     R = poses[..., :3, :3]
     err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2))
     det = np.linalg.det(R)
@@ -379,7 +379,7 @@ def label_problems(label: Any) -> list[str]:
         problems.append(f"label {label[:20]!r}... is {len(label)} characters; at most {MAX_LABEL_LENGTH}")
     if _UNSAFE_LABEL.search(label) or label in (".", "..") or label.startswith("."):
         problems.append(
-            f"label {label!r} is not safe as a file name: no '/', '\\\\', control characters "
+            f"label {label!r} is not safe as a file name: no '/', '\\', control characters "
             "or leading '.'; use the form <noun>_<index>, e.g. 'mug_0'"
         )
     return problems
@@ -417,12 +417,14 @@ class Camera:
         object.__setattr__(self, "world_to_camera", E)
         if _check_shape(K, (None, 3, 3), "camera.K", problems):
             _check_finite(K, "camera.K", problems)
-            if np.isfinite(K).all():
+            if len(K) and np.isfinite(K).all():
                 if (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
                     problems.append("camera.K: focal lengths fx, fy must be > 0")
                 if np.abs(K[:, 2] - [0.0, 0.0, 1.0]).max() > 1e-9:
                     problems.append("camera.K: last row must be [0, 0, 1]")
         if _check_shape(E, (None, 4, 4), "camera.world_to_camera", problems):
+            if len(E) == 0:
+                problems.append("camera.world_to_camera has no frames; a scene needs at least one")
             _check_finite(E, "camera.world_to_camera", problems)
             _check_se3(E, "camera.world_to_camera", problems)
             if K is not None and K.ndim == 3 and len(K) != len(E):
@@ -486,7 +488,9 @@ class Ground:
             norm = float(np.linalg.norm(n)) if np.isfinite(n).all() else 0.0
             if norm < 1e-9:
                 problems.append("ground.normal must be a non-zero vector")
-            else:
+            elif abs(norm - 1.0) > 1e-12:
+                # an already unit normal is kept as is: normalising twice can change the last
+                # bit, and a bundle must load exactly what was saved
                 n = n / norm
                 n.setflags(write=False)
         object.__setattr__(self, "normal", n)

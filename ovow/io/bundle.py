@@ -135,6 +135,8 @@ def load_bundle(path: str | Path) -> Scene:
     jpath = root / SCENE_JSON
     if not jpath.is_file():
         raise BundleError(f"{jpath} is missing: {root} is not a scene bundle (create one with `ovow recon` or Scene.save)")
+    # a symlinked scene.json or arrays.npz could point anywhere: both must resolve inside too
+    _inside(root, SCENE_JSON, SCENE_JSON)
     if jpath.stat().st_size > MAX_JSON_BYTES:
         raise BundleError(f"{jpath} is larger than {MAX_JSON_BYTES} bytes; refusing to parse it")
     try:
@@ -151,7 +153,7 @@ def load_bundle(path: str | Path) -> Scene:
             f"{jpath} was written by a newer ovow (schema version {version}, this ovow reads up to "
             f"{VERSION}); upgrade ovow: pip install -U ovow"
         )
-    arrays = _load_arrays(root / ARRAYS)
+    arrays = _load_arrays(_inside(root, ARRAYS, ARRAYS))
     try:
         return _scene_from(doc, arrays, root)
     except SceneValidationError as exc:
@@ -167,7 +169,7 @@ def _array(arrays: dict[str, np.ndarray], key: str, root: Path) -> np.ndarray:
 
 
 def _scene_from(doc: dict, arrays: dict[str, np.ndarray], root: Path) -> Scene:
-    instances = []
+    instances, problems = [], []
     records = doc["instances"]
     if not isinstance(records, list):
         raise BundleError(f"{root / SCENE_JSON}: 'instances' must be a list")
@@ -183,21 +185,26 @@ def _scene_from(doc: dict, arrays: dict[str, np.ndarray], root: Path) -> Scene:
             if img is None:
                 raise BundleError(f"texture {tex_path} is missing or not an image; the bundle is corrupt")
             texture = img[:, :, ::-1]
-        mesh = Mesh(ply["vertices"], ply["faces"], vertex_colors=ply["colors"], uv=ply["uv"], texture=texture)
-        vertices = arrays.get(f"vertices/{i:03d}")
-        instances.append(
-            Instance(
-                label=rec["label"],
-                motion=rec["motion"],
-                mesh=mesh,
-                poses=_array(arrays, f"poses/{i:03d}", root),
-                vertices=vertices,
-                density=rec.get("density", 500.0),
-                mass=rec.get("mass"),
-                friction=rec.get("friction", 0.8),
-                description=rec.get("description", ""),
+        try:
+            mesh = Mesh(ply["vertices"], ply["faces"], vertex_colors=ply["colors"], uv=ply["uv"], texture=texture)
+            instances.append(
+                Instance(
+                    label=rec["label"],
+                    motion=rec["motion"],
+                    mesh=mesh,
+                    poses=_array(arrays, f"poses/{i:03d}", root),
+                    vertices=arrays.get(f"vertices/{i:03d}"),
+                    density=rec.get("density", 500.0),
+                    mass=rec.get("mass"),
+                    friction=rec.get("friction", 0.8),
+                    description=rec.get("description", ""),
+                )
             )
-        )
+        except SceneValidationError as exc:
+            # keep going, so one error lists the problems of every instance
+            problems += [f"instances[{i}]: {p}" for p in exc.problems]
+    if problems:
+        raise SceneValidationError(problems)
     cam = doc["camera"]
     camera = Camera(
         _array(arrays, "camera/K", root),

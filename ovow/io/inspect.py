@@ -11,6 +11,10 @@ def _fmt_list(values) -> str:
     return "[" + ", ".join(f"{v:.3f}" for v in values) + "]"
 
 
+def _fmt_env(env) -> str:
+    return "none" if env is None else f"{env.shape[1]}x{env.shape[0]}"
+
+
 def describe_scene(scene: Scene) -> str:
     """Multi-line summary: instances, motion classes, counts, watertightness, camera, ground, meta."""
     cam = scene.camera
@@ -23,7 +27,7 @@ def describe_scene(scene: Scene) -> str:
         f"{'moving' if moving_camera else 'static'}",
         f"ground: normal {_fmt_list(scene.ground.normal)} offset {scene.ground.offset:.4f}"
         f"{' (gravity aligned: z = 0, +Z up)' if scene.ground.is_aligned else ' (not aligned: run `ovow assemble`)'}",
-        f"lighting: environment map {'%dx%d' % scene.lighting.environment.shape[1::-1] if scene.lighting.environment is not None else 'none'}",
+        f"lighting: environment map {_fmt_env(scene.lighting.environment)}",
     ]
     if scene.instances:
         lines.append(f"scene diagonal: {scene.diagonal:.3f} m")
@@ -57,3 +61,52 @@ def _describe_meta(key: str, value, indent: int = 0) -> list[str]:
     if isinstance(value, tuple) and len(value) > 8:
         return [f"{pad}{key}: [{len(value)} items]"]
     return [f"{pad}{key}: {value}"]
+
+
+#: at most this many frames are decoded to summarise depth and masks (fast on long videos)
+DESCRIBE_SAMPLES = 10
+
+
+def describe_sequence(seq) -> str:
+    """Multi-line summary of an input :class:`ovow.io.sequence.Sequence`: kind, source, frames,
+    size, fps, K, depth range (min / median / max of valid readings, metres) and invalid
+    fraction, masks and instance ids, over at most :data:`DESCRIBE_SAMPLES` evenly spaced frames."""
+    n = len(seq)
+    lines = [
+        f"input: {seq.kind} {seq.source}",
+        f"frames: {n} at {seq.fps:g} fps ({n / seq.fps:.2f} s), {seq.width}x{seq.height}",
+    ]
+    if seq.K is None:
+        lines.append("K: none (RGB-only; pass --intrinsics fx,fy,cx,cy, or reconstruction assumes a field of view)")
+    else:
+        K = seq.K
+        lines.append(f"K: fx={K[0, 0]:.3f} fy={K[1, 1]:.3f} cx={K[0, 2]:.3f} cy={K[1, 2]:.3f}")
+    picks = np.unique(np.linspace(0, n - 1, min(n, DESCRIBE_SAMPLES)).round().astype(int))
+    valid, invalid, total, ids = [], 0, 0, set()
+    for t in picks:
+        frame = seq[int(t)]
+        if frame.depth is not None:
+            good = frame.depth > 0
+            valid.append(frame.depth[good])
+            invalid += int((~good).sum())
+            total += good.size
+        if frame.mask is not None:
+            ids.update(int(i) for i in np.unique(frame.mask) if i != 0)
+    sampled = f"over {len(picks)} sampled frame(s)" if len(picks) < n else f"over all {n} frame(s)"
+    if not seq.has_depth:
+        lines.append("depth: none (RGB-only input)")
+    else:
+        values = np.concatenate(valid) if valid else np.zeros(0, np.float32)
+        if values.size:
+            lines.append(
+                f"depth: {values.min():.3f} / {np.median(values):.3f} / {values.max():.3f} m (min / median / max), "
+                f"{invalid / max(total, 1):.1%} invalid, {sampled}"
+            )
+        else:
+            lines.append(f"depth: no valid reading ({sampled}); check the depth files and --depth-scale")
+    if seq.has_masks:
+        lines.append(f"masks: yes, {len(ids)} instance id(s) {sorted(ids)[:20]} {sampled}")
+    else:
+        lines.append("masks: none")
+    lines += [f"note: {note}" for note in seq.notes]
+    return "\n".join(lines)

@@ -1,0 +1,424 @@
+"""The metrics of the paper (sec. 4.2) and of its validation set, for one scene against ground truth.
+
+Every metric is computed in a frame that does not depend on the world each scene chose:
+both scenes are mapped into **the camera frame of their own frame 0**
+(:func:`in_camera0`), which is the same physical frame for a reconstruction and its
+ground truth. A global rotation or translation of either world changes no score.
+
+Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`):
+
+- ``scene_iou_aabb`` / ``scene_iou_obb``: volumetric IoU of the union of predicted boxes
+  vs the union of ground-truth boxes (paper: "Scene-IoU"), mean over the evaluation
+  frames. AABBs are gravity aligned: axis-aligned in camera-0 coordinates rotated so +Z
+  is the *ground-truth* ground normal, for both scenes. OBBs are minimum-volume boxes.
+- ``object_iou``: per-object volumetric mesh IoU after Hungarian matching (paper:
+  "Object-IoU"), mean over the evaluation frames, summed over matched pairs and divided
+  by ``max(n_gt, n_pred)``: every unmatched object, on either side, counts 0.
+- ``chamfer_l2`` (cm^2, mean over matched pairs) and ``fscore_1cm/2cm/5cm`` (unmatched
+  count 0, like Object-IoU) between surface samples of matched objects.
+- ``rot_err_deg``: for rigid ground-truth objects, per frame, the geodesic angle between
+  the predicted and true rotation *since frame 0* (``R(t) R(0)^T``), so it does not
+  depend on the canonical frame a reconstructed mesh was built in; objects with a
+  continuous rotational symmetry are left out (:func:`ovow.bench.shapes.symmetry_axis`,
+  or ``gt.meta["symmetric"]``, a list of labels). ``trans_err_cm``: per frame, the
+  distance between the predicted and true mesh centroids. Means over frames and objects.
+- ``vertex_err_cm`` / ``vertex_err_p90_cm``: for deformable ground-truth objects, per
+  frame, the distance of each true vertex to its predicted position (same vertex count
+  and a deformable prediction) or to the predicted surface (otherwise); mean and 90th
+  percentile over vertices and frames. ``deform_chamfer_l2`` (cm^2) over every frame,
+  ``volume_change_err_pct``: mean over frames of ``|dV_pred(t) - dV_gt(t)|`` where
+  ``dV(t) = V(t) / V(0) - 1`` (in %).
+- ``motion_acc``: fraction of ground-truth objects matched to a prediction of their
+  motion class (unmatched ones are wrong). ``count_err``: ``|n_pred - n_gt|``.
+- ``pl``: 100 x normalised RGB MSE between the input frames and the reconstruction
+  re-rendered from its own cameras, over the input object masks united with the pixels
+  the reconstruction covers (:mod:`ovow.bench.photometric`). Without input frames the
+  ground truth re-rendered by the same renderer is the target.
+
+NaN marks a metric that does not apply (no rigid object for ``rot_err_deg``, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ovow.bench.boxes import (
+    aabb_of_points,
+    aabb_union_iou,
+    box_union_iou,
+    gravity_frame,
+    oriented_box,
+    transform_box,
+)
+from ovow.bench.shapes import Solid, SurfaceSamples, chamfer_fscore, nearest_surface_distance, solid_iou, symmetry_axis
+from ovow.errors import OvowError
+from ovow.scene import Ground, Instance, Motion, Scene, invert_se3
+
+#: key -> (unit, True when higher is better, short column title); the order of the table
+METRICS: dict[str, tuple[str, bool, str]] = {
+    "scene_iou_aabb": ("", True, "IoU-AABB"),
+    "scene_iou_obb": ("", True, "IoU-OBB"),
+    "object_iou": ("", True, "Obj-IoU"),
+    "chamfer_l2": ("cm^2", False, "CD-L2"),
+    "fscore_1cm": ("", True, "F@1cm"),
+    "fscore_2cm": ("", True, "F@2cm"),
+    "fscore_5cm": ("", True, "F@5cm"),
+    "rot_err_deg": ("deg", False, "Rot"),
+    "trans_err_cm": ("cm", False, "Trans"),
+    "vertex_err_cm": ("cm", False, "Vert"),
+    "vertex_err_p90_cm": ("cm", False, "Vert90"),
+    "deform_chamfer_l2": ("cm^2", False, "DefCD"),
+    "volume_change_err_pct": ("%", False, "dVol"),
+    "motion_acc": ("", True, "MotAcc"),
+    "count_err": ("", False, "CntErr"),
+    "pl": ("", False, "PL"),
+}
+
+CM2 = 1e4  # m^2 -> cm^2
+
+
+class BenchError(OvowError):
+    """A scene cannot be scored against its ground truth as given."""
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Settings of the metrics; the defaults reproduce the paper's protocol where it gives one."""
+
+    #: frames scored by the IoU, Chamfer and PL metrics, uniformly spread over the video
+    #: (paper sec. 4.1: the single-image baselines are scored on 7 uniformly sampled frames)
+    n_eval_frames: int = 7
+    #: Monte-Carlo samples of the OBB Scene-IoU (standard error <= 0.5 sqrt(2 / n), see boxes.py)
+    obb_samples: int = 100_000
+    #: inside-lattice points per object for the Object-IoU (error below 0.01, see shapes.py)
+    iou_lattice: int = 4000
+    #: surface samples per object for Chamfer-L2 / F-score
+    surface_samples: int = 3000
+    #: F-score distance thresholds tau (m): 1, 2 and 5 cm
+    fscore_thresholds: tuple[float, float, float] = (0.01, 0.02, 0.05)
+    #: a matched pair with zero IoU still counts as matched when its centroids are this close (m)
+    match_radius: float = 0.10
+    #: rotational-symmetry test tolerance, fraction of the object's bounding-box diagonal
+    symmetry_tol: float = 0.01
+    #: PL images are rendered with their longer side at most this many pixels (speed)
+    pl_max_side: int = 256
+    #: surface samples per deformable object and frame for the per-frame Chamfer
+    deform_samples: int = 1500
+    #: seed of every sampled quantity (metrics are deterministic)
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def in_camera0(scene: Scene) -> Scene:
+    """The same scene with its world moved into the camera frame of frame 0.
+
+    Every pose becomes ``world_to_camera[0] @ pose``; the camera and ground follow, so
+    ``world_to_camera[0]`` becomes the identity.
+    """
+    T = scene.camera.world_to_camera[0]
+    T_inv = invert_se3(T)
+    instances = [dataclasses.replace(inst, poses=T @ inst.poses) for inst in scene.instances]
+    camera = dataclasses.replace(scene.camera, world_to_camera=scene.camera.world_to_camera @ T_inv)
+    normal = T[:3, :3] @ scene.ground.normal
+    ground = Ground(normal, scene.ground.offset - float(normal @ T[:3, 3]))
+    return dataclasses.replace(scene, instances=tuple(instances), camera=camera, ground=ground)
+
+
+def eval_frames(n_frames: int, n_eval: int) -> np.ndarray:
+    """Up to ``n_eval`` frame indices spread uniformly over ``0 .. n_frames - 1`` (first and last included)."""
+    return np.unique(np.round(np.linspace(0, n_frames - 1, max(1, min(n_eval, n_frames)))).astype(int))
+
+
+# --------------------------------------------------------------------------- per-object caches
+
+
+class _Object:
+    """What the metrics need of one instance, computed once (per frame for deformables)."""
+
+    def __init__(self, inst: Instance, config: MetricsConfig):
+        self.inst = inst
+        self.config = config
+        self.deforming = inst.vertices is not None
+        self._solids: dict[int, Solid] = {}
+        self._obbs: dict[int, Any] = {}
+        self.samples = SurfaceSamples.build(
+            inst.mesh.vertices, inst.mesh.faces, n=config.surface_samples, seed=config.seed
+        )
+
+    def _key(self, t: int) -> int:
+        return t if self.deforming else -1
+
+    def solid(self, t: int) -> Solid:
+        key = self._key(t)
+        if key not in self._solids:
+            self._solids[key] = Solid.build(self.inst.local_vertices(t), self.inst.mesh.faces, self.config.iou_lattice)
+        return self._solids[key]
+
+    def obb(self, t: int):
+        """Minimum-volume box in the common frame at frame t (object-frame box moved by the pose)."""
+        key = self._key(t)
+        if key not in self._obbs:
+            self._obbs[key] = oriented_box(self.inst.local_vertices(t))
+        return transform_box(self._obbs[key], self.inst.poses[t])
+
+    def centroid(self, t: int) -> np.ndarray:
+        """(3,) centroid of the mesh volume at frame t (common frame)."""
+        s = self.solid(t)
+        local = s.inside.mean(axis=0) if len(s.inside) else self.inst.local_vertices(t).mean(axis=0)
+        return self.inst.poses[t][:3, :3] @ local + self.inst.poses[t][:3, 3]
+
+    def surface(self, t: int) -> np.ndarray:
+        return self.samples.points(self.inst.local_vertices(t), self.inst.poses[t])
+
+
+def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Geodesic angle (deg) of rotations (..., 3, 3)."""
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _symmetric_labels(gt: Scene, objects: list[_Object], tol: float) -> set[str]:
+    declared = gt.meta.get("symmetric")
+    if declared is not None:
+        return {str(label) for label in declared}
+    return {
+        o.inst.label
+        for o in objects
+        if o.inst.motion == Motion.RIGID and symmetry_axis(o.inst.mesh.vertices, o.inst.mesh.faces, tol=tol) is not None
+    }
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def _state(instances, t: int) -> bytes:
+    """A key that is equal for two frames in which these instances are placed and shaped alike."""
+    return b"".join(i.poses[t].tobytes() + (b"" if i.vertices is None else i.vertices[t].tobytes()) for i in instances)
+
+
+def _per_frame(frames: np.ndarray, key, compute) -> list:
+    """``compute(t)`` for each frame, reusing the value of an earlier frame with the same ``key(t)``.
+
+    Static scenes (and the static objects of 4D scenes) look the same in every frame, so
+    most per-frame metrics are computed once.
+    """
+    cache: dict[bytes, object] = {}
+    out = []
+    for t in frames:
+        k = key(int(t))
+        if k not in cache:
+            cache[k] = compute(int(t))
+        out.append(cache[k])
+    return out
+
+
+def _iou_matrix(gts: list[_Object], preds: list[_Object], frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over frames of the pairwise IoU (n_gt, n_pred), and of the centroid distances (m)."""
+    iou = np.zeros((len(gts), len(preds)))
+    dist = np.zeros((len(gts), len(preds)))
+    for i, g in enumerate(gts):
+        for j, p in enumerate(preds):
+
+            def pair(t: int, g=g, p=p) -> tuple[float, float]:
+                lo = np.maximum(g.inst.world_vertices(t).min(axis=0), p.inst.world_vertices(t).min(axis=0))
+                hi = np.minimum(g.inst.world_vertices(t).max(axis=0), p.inst.world_vertices(t).max(axis=0))
+                value = solid_iou(g.solid(t), g.inst.poses[t], p.solid(t), p.inst.poses[t]) if (hi > lo).all() else 0.0
+                return value, float(np.linalg.norm(g.centroid(t) - p.centroid(t)))
+
+            values = _per_frame(frames, lambda t, g=g, p=p: _state([g.inst, p.inst], t), pair)
+            iou[i, j], dist[i, j] = np.mean(values, axis=0)
+    return iou, dist
+
+
+def match(iou: np.ndarray, dist: np.ndarray, match_radius: float) -> list[tuple[int, int]]:
+    """Hungarian matching of ground-truth rows to predicted columns.
+
+    Maximises the summed IoU; among pairs of equal IoU (typically 0) the nearer
+    centroids win. A pair with zero IoU and centroids farther than ``match_radius``
+    (m) is no match.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    if iou.size == 0:
+        return []
+    rows, cols = linear_sum_assignment(-iou + 1e-3 * dist)
+    return [(int(i), int(j)) for i, j in zip(rows, cols) if iou[i, j] > 0 or dist[i, j] <= match_radius]
+
+
+# --------------------------------------------------------------------------- evaluate
+
+
+def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, video=None) -> dict[str, float]:
+    """Every metric of :data:`METRICS` for ``pred`` scored against ``gt`` (definitions: module docstring).
+
+    Parameters
+    ----------
+    gt, pred : scenes with the same number of frames
+    config : :class:`MetricsConfig` (defaults: the paper's protocol)
+    video : the input sequence (an :class:`ovow.io.sequence.Sequence`, or anything whose
+        ``video[t]`` has ``.color`` (H, W, 3) uint8 and ``.mask`` (H, W) int or None), the
+        target of the photometric loss; None renders the ground truth as target
+
+    Returns
+    -------
+    dict key -> float, NaN where a metric does not apply
+    """
+    config = config or MetricsConfig()
+    if gt.n_frames != pred.n_frames:
+        raise BenchError(
+            f"the prediction has {pred.n_frames} frames and the ground truth {gt.n_frames}; "
+            "score a reconstruction of the whole sequence (or cut the ground truth with the same frames)"
+        )
+    gt_c, pred_c = in_camera0(gt), in_camera0(pred)
+    frames = eval_frames(gt.n_frames, config.n_eval_frames)
+    gts = [_Object(inst, config) for inst in gt_c.instances]
+    preds = [_Object(inst, config) for inst in pred_c.instances]
+    n_gt, n_pred = len(gts), len(preds)
+    n_max = max(n_gt, n_pred, 1)
+    out: dict[str, float] = {key: float("nan") for key in METRICS}
+
+    # Scene-IoU, gravity-aligned AABB and OBB, per evaluation frame
+    R_up = gravity_frame(gt_c.ground.normal)
+
+    def scene_iou(t: int) -> tuple[float, float]:
+        boxes_g = np.array([aabb_of_points(o.inst.world_vertices(t) @ R_up.T) for o in gts]).reshape(-1, 2, 3)
+        boxes_p = np.array([aabb_of_points(o.inst.world_vertices(t) @ R_up.T) for o in preds]).reshape(-1, 2, 3)
+        obb = box_union_iou([o.obb(t) for o in gts], [o.obb(t) for o in preds], n_samples=config.obb_samples,
+                            seed=config.seed)
+        return aabb_union_iou(boxes_g, boxes_p), obb
+
+    out["scene_iou_aabb"], out["scene_iou_obb"] = (
+        float(v) for v in np.mean(_per_frame(frames, lambda t: _state([o.inst for o in gts + preds], t), scene_iou), axis=0)
+    )
+
+    iou, dist = _iou_matrix(gts, preds, frames)
+    pairs = match(iou, dist, config.match_radius)
+    out["object_iou"] = float(sum(iou[i, j] for i, j in pairs) / n_max)
+    out["count_err"] = float(abs(n_pred - n_gt))
+    out["motion_acc"] = float(sum(gts[i].inst.motion == preds[j].inst.motion for i, j in pairs) / max(n_gt, 1))
+
+    # surface accuracy of matched pairs
+    if pairs:
+        chamfers, fscores = [], np.zeros(len(config.fscore_thresholds))
+        for i, j in pairs:
+            per_frame = _per_frame(
+                frames,
+                lambda t, i=i, j=j: _state([gts[i].inst, preds[j].inst], t),
+                lambda t, i=i, j=j: chamfer_fscore(preds[j].surface(t), gts[i].surface(t), config.fscore_thresholds),
+            )
+            chamfers.append(np.mean([c for c, _ in per_frame]))
+            fscores += np.mean([f for _, f in per_frame], axis=0)
+        out["chamfer_l2"] = float(np.mean(chamfers) * CM2)
+        for key, value in zip(("fscore_1cm", "fscore_2cm", "fscore_5cm"), fscores / n_max):
+            out[key] = float(value)
+    elif n_max:
+        out.update(fscore_1cm=0.0, fscore_2cm=0.0, fscore_5cm=0.0)
+
+    out.update(_pose_errors(gt, gts, preds, pairs, config))
+    out.update(_deformable_errors(gts, preds, pairs, config))
+    out["pl"] = _photometric(gt_c, pred, frames, video, config)
+    return out
+
+
+def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig) -> dict[str, float]:
+    """Rotation (deg, since frame 0) and centroid translation (cm) errors of rigid ground-truth objects."""
+    rigid = [(i, j) for i, j in pairs if gts[i].inst.motion == Motion.RIGID]
+    if not rigid:
+        return {}
+    symmetric = _symmetric_labels(gt, [gts[i] for i, _ in rigid], config.symmetry_tol)
+    rot, trans = [], []
+    T = gt.n_frames
+    for i, j in rigid:
+        g, p = gts[i], preds[j]
+        if g.inst.label not in symmetric:
+            Rg = g.inst.poses[:, :3, :3] @ g.inst.poses[0, :3, :3].T
+            Rp = p.inst.poses[:, :3, :3] @ p.inst.poses[0, :3, :3].T
+            rot.append(_rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2)))
+        trans.append([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)])
+    return {
+        "rot_err_deg": float(np.mean(rot)) if rot else float("nan"),
+        "trans_err_cm": float(np.mean(trans) * 100.0),
+    }
+
+
+def _signed_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(T,) volumes of one topology (faces (F, 3)) over vertices (T, V, 3)."""
+    tri = vertices[:, faces]  # (T, F, 3, 3)
+    return np.einsum("tfi,tfi->tf", tri[:, :, 0], np.cross(tri[:, :, 1], tri[:, :, 2])).sum(axis=1) / 6.0
+
+
+def _deformable_errors(gts, preds, pairs, config: MetricsConfig) -> dict[str, float]:
+    """Per-vertex error, per-frame Chamfer and volume-change error of deformable ground-truth objects."""
+    deform = [(i, j) for i, j in pairs if gts[i].inst.motion == Motion.DEFORMABLE]
+    if not deform:
+        return {}
+    errors, chamfers, dvol = [], [], []
+    for i, j in deform:
+        g, p = gts[i].inst, preds[j].inst
+        T = g.n_frames
+        same_topology = p.vertices is not None and p.mesh.vertices.shape == g.mesh.vertices.shape
+        gs = SurfaceSamples.build(g.mesh.vertices, g.mesh.faces, n=config.deform_samples, seed=config.seed)
+        ps = SurfaceSamples.build(p.mesh.vertices, p.mesh.faces, n=config.deform_samples, seed=config.seed)
+        for t in range(T):
+            vg, vp = g.world_vertices(t), p.world_vertices(t)
+            if same_topology:
+                errors.append(np.linalg.norm(vp - vg, axis=1))
+            else:
+                errors.append(nearest_surface_distance(vp, p.mesh.faces, vg))
+            chamfers.append(chamfer_fscore(ps.points(vp), gs.points(vg), ())[0])
+        vol_g = _signed_volumes(np.stack([g.local_vertices(t) for t in range(T)]), g.mesh.faces)
+        vol_p = _signed_volumes(np.stack([p.local_vertices(t) for t in range(T)]), p.mesh.faces)
+        dvol.append(np.abs((vol_p / vol_p[0] - 1.0) - (vol_g / vol_g[0] - 1.0)))
+    err = np.concatenate(errors)
+    return {
+        "vertex_err_cm": float(err.mean() * 100.0),
+        "vertex_err_p90_cm": float(np.percentile(err, 90) * 100.0),
+        "deform_chamfer_l2": float(np.mean(chamfers) * CM2),
+        "volume_change_err_pct": float(np.mean(np.concatenate(dvol)) * 100.0),
+    }
+
+
+def _photometric(gt_c: Scene, pred: Scene, frames: np.ndarray, video, config: MetricsConfig) -> float:
+    """PL over the evaluation frames (see :mod:`ovow.bench.photometric`)."""
+    from ovow.bench.photometric import photometric_loss, render
+
+    cam = gt_c.camera
+    scale = min(1.0, config.pl_max_side / max(cam.width, cam.height))
+    if (pred.camera.width, pred.camera.height) != (cam.width, cam.height):
+        raise BenchError(
+            f"the prediction's camera is {pred.camera.width}x{pred.camera.height} and the input "
+            f"{cam.width}x{cam.height}; PL compares images of the input size"
+        )
+
+    def key(scene: Scene):
+        camera = scene.camera
+        return lambda t: _state(scene.instances, t) + camera.world_to_camera[t].tobytes() + camera.K[t].tobytes()
+
+    pred_images = _per_frame(frames, key(pred), lambda t: render(pred, t, scale=scale))
+    gt_images = _per_frame(frames, key(gt_c), lambda t: render(gt_c, t, scale=scale)) if video is None else None
+    rendered, targets, masks = [], [], []
+    for k, t in enumerate(frames):
+        color, ids, _ = pred_images[k]
+        if gt_images is not None:
+            target, gt_ids, _ = gt_images[k]
+            object_mask = gt_ids > 0
+        else:
+            import cv2
+
+            frame = video[int(t)]
+            size = (color.shape[1], color.shape[0])
+            target = cv2.resize(np.asarray(frame.color), size, interpolation=cv2.INTER_AREA)
+            if frame.mask is not None:
+                object_mask = cv2.resize(np.asarray(frame.mask, np.int32), size, interpolation=cv2.INTER_NEAREST) > 0
+            else:
+                object_mask = render(gt_c, int(t), scale=scale)[1] > 0
+        rendered.append(color)
+        targets.append(target)
+        masks.append(object_mask | (ids > 0))
+    return photometric_loss(np.stack(rendered), np.stack(targets), np.stack(masks))

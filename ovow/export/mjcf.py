@@ -1,0 +1,518 @@
+"""MJCF export: ``OUT/scene.xml`` with its assets in ``OUT/assets/``, built with ``mujoco.MjSpec``.
+
+The spec that :func:`build_spec` returns is the one :func:`to_mjcf` writes and the one
+``ovow.physics.verify`` compiles, so what is verified is what is exported.
+
+Layout of the model:
+
+- a ground plane (the scene's ``Ground``; z = 0 after assembly) and a key light;
+- one body per instance, named by its sanitised label, whose frame is the object
+  frame (``data.xpos`` / ``data.xquat`` are the instance pose); a free joint on each
+  (static in the video does not mean immovable), welded instead for static instances
+  with ``fix_static``; deformables are a flex under a mocap body (see :mod:`ovow.export.flex`);
+- mass, centre of mass and full inertia set on the body from
+  :func:`ovow.export.inertia.mass_properties`, with ``inertiafromgeom="false"`` so no
+  geom adds mass: the visual mesh (group 2, no contacts, density 0) and the convex
+  collision hulls (group 3), which may overlap, are geometry only;
+- a mocap body ``ovow_camera`` holding the video camera ``video``;
+- one keyframe ``frame_NNNN`` per video frame: ``qpos`` gives that frame's poses,
+  ``qvel`` comes from central differences of the poses, ``mpos`` / ``mquat`` place the
+  camera and the deformables, ``time`` is ``t / fps``.
+
+``MjSpec.to_xml`` writes numbers with 6 significant digits; poses, keyframes and
+inertials are rewritten at full float64 precision afterwards so the file reproduces
+the video's poses to ~1e-12 m, not 1e-6 relative.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ovow.errors import ExportError
+from ovow.export.flex import FlexConfig
+from ovow.scene import Motion, Scene
+
+#: folder (relative to OUT) of the mesh and texture files
+ASSET_DIR = "assets"
+#: sidecar with the exact per-frame vertices of deformables
+DEFORMATION_FILE = "deformation.npz"
+CAMERA_BODY = "ovow_camera"
+GROUND = "ground"
+
+
+@dataclass(frozen=True)
+class MjcfConfig:
+    """Simulation options written into ``scene.xml``."""
+
+    #: s; MuJoCo's default, stable for the flex defaults
+    timestep: float = 0.002
+    #: integrator for rigid-only scenes; scenes with a deformable use "discrete" (flex elasticity needs it)
+    integrator: str = "implicitfast"
+    #: m, half-size of the rendered ground plane; 0 picks max(2, 2 x scene diagonal)
+    ground_size: float = 0.0
+    #: geom group of the visual meshes (MuJoCo's viewer shows 0-2 by default)
+    visual_group: int = 2
+    #: geom group of the collision hulls (hidden by default in the viewer)
+    collision_group: int = 3
+    #: deformable (flex) settings
+    flex: FlexConfig = field(default_factory=FlexConfig)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _num(x) -> str:
+    """Shortest text that reads back as the same float64."""
+    return repr(float(x) + 0.0)
+
+
+def _vec(values) -> str:
+    return " ".join(_num(v) for v in np.ravel(values))
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z) of rotations (..., 3, 3), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat(scalar_first=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def _velocities(poses: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Free-joint velocities per frame by central differences (one-sided at the ends).
+
+    Returns linear velocity (T, 3) in world and angular velocity (T, 3) in the body
+    frame, as MuJoCo's free joint ``qvel`` holds them.
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = len(poses)
+    lin = np.zeros((T, 3))
+    ang = np.zeros((T, 3))
+    if T < 2:
+        return lin, ang
+    dt = 1.0 / fps
+    lin[:] = np.gradient(poses[:, :3, 3], dt, axis=0)
+    R = poses[:, :3, :3]
+    # body-frame rotation vector between consecutive frames; the rotation axis is the same
+    # in frames t and t+1, so forward and backward steps average without re-expressing
+    step = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec() / dt
+    ang[0], ang[-1] = step[0], step[-1]
+    ang[1:-1] = 0.5 * (step[:-1] + step[1:])
+    return lin, ang
+
+
+def _obj_bytes(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None) -> bytes:
+    """Wavefront OBJ text at full float64 precision (MuJoCo reads ``v`` / ``vt`` / ``f``)."""
+    lines = [f"v {_num(x)} {_num(y)} {_num(z)}" for x, y, z in vertices]
+    if uv is None:
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    else:
+        lines += [f"vt {_num(u)} {_num(v)}" for u, v in uv]
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in faces]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def _asset(assets: dict[str, bytes], data: bytes, ext: str) -> str:
+    """Store ``data`` under a content-hashed file name and return that name."""
+    name = f"{hashlib.sha256(data).hexdigest()[:20]}.{ext}"
+    assets[name] = data
+    return name
+
+
+def _z_to(normal: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) quaternion turning +Z onto ``normal``."""
+    from scipy.spatial.transform import Rotation
+
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, normal)
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0]) if normal[2] > 0 else np.array([0.0, 1.0, 0.0, 0.0])
+    angle = np.arctan2(s, float(z @ normal))
+    return Rotation.from_rotvec(axis / s * angle).as_quat(scalar_first=True)
+
+
+def _camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo camera (looks down -Z, +Y up) positions (T, 3) and quaternions (T, 4) in world."""
+    from ovow.scene import invert_se3
+
+    c2w = invert_se3(scene.camera.world_to_camera)
+    R = c2w[:, :3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenCV (+Y down, +Z forward) to MuJoCo
+    return c2w[:, :3, 3].copy(), _quat_wxyz(R)
+
+
+# --------------------------------------------------------------------------- spec
+
+
+def build_spec(
+    scene: Scene,
+    *,
+    frame: int = 0,
+    fix_static: bool = False,
+    collision="default",
+    cache_dir=None,
+    hulls: dict | None = None,
+    config: MjcfConfig | None = None,
+):
+    """The MuJoCo model of ``scene`` as an ``mujoco.MjSpec`` (assets in ``spec.assets``) and a report.
+
+    Parameters
+    ----------
+    scene : the scene; poses (T, 4, 4) object-to-world, metres
+    frame : video frame whose state is the model's default state (``qpos0``); negative counts from the end
+    fix_static : weld static instances to the world instead of giving them free joints
+    collision : preset name or :class:`ovow.export.collision.CollisionPreset` for the hulls
+    cache_dir : hull / tetrahedra cache: None for the default (``~/.cache/ovow``), False for none, or a folder
+    hulls : precomputed ``{label: HullSet}`` (skips the decomposition)
+    config : :class:`MjcfConfig`
+
+    Returns
+    -------
+    spec : ``mujoco.MjSpec``, ready for ``spec.compile()`` (meshes come from ``spec.assets``)
+    report : dict: ``names`` {label: body name}, ``frame``, ``keyframes``, ``mass`` {label: kg},
+        ``deformables`` {label: {...}}, ``warnings``, ``collision`` (see :func:`collision_report`),
+        and ``deformation`` (the per-frame vertices of deformables, {body name: (T, V, 3)}, not JSON)
+    """
+    from ovow._mujoco import import_mujoco
+    from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
+    from ovow.export.flex import add_flex, tetrahedralize
+    from ovow.export.inertia import mass_properties
+    from ovow.export.materials import base_rgba, texture_png
+    from ovow.export.names import unique_safe_names
+
+    mujoco = import_mujoco()
+    config = config or MjcfConfig()
+    if not -scene.n_frames <= frame < scene.n_frames:
+        raise ExportError(f"frame {frame} is out of range for a {scene.n_frames}-frame scene; pick 0..{scene.n_frames - 1}")
+    frame = frame % scene.n_frames
+    cache = resolve_cache_dir(cache_dir)
+    if hulls is None:
+        hulls = scene_hulls(scene, collision, cache_dir=cache)
+    missing = [label for label in scene.labels if label not in hulls]
+    if missing:
+        raise ExportError(f"no collision hulls for {missing}; compute them with ovow.export.collision.scene_hulls(scene)")
+    names = unique_safe_names(scene.labels)
+    reserved = {GROUND, CAMERA_BODY, "world"}
+    names = {label: (f"{n}_obj" if n in reserved else n) for label, n in names.items()}
+    has_flex = any(inst.motion == Motion.DEFORMABLE for inst in scene.instances)
+
+    spec = mujoco.MjSpec()
+    spec.modelname = "ovow_scene"
+    spec.meshdir = ASSET_DIR
+    spec.texturedir = ASSET_DIR
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.autolimits = True
+    spec.option.timestep = config.timestep
+    integrator = "discrete" if has_flex else config.integrator
+    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{integrator.upper()}")
+    spec.visual.global_.offwidth = max(640, scene.camera.width)
+    spec.visual.global_.offheight = max(480, scene.camera.height)
+    spec.visual.headlight.ambient = [float(x) for x in np.clip(scene.lighting.ambient, 0, 1)]
+    assets: dict[str, bytes] = {}
+
+    # ground plane and key light
+    size = config.ground_size or max(2.0, 2.0 * scene.diagonal)
+    normal = scene.ground.normal
+    spec.worldbody.add_geom(
+        name=GROUND,
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[size, size, 0.05],
+        pos=(-scene.ground.offset * normal).tolist(),
+        quat=_z_to(normal).tolist(),
+        rgba=[0.55, 0.55, 0.55, 1.0],
+    )
+    sun = np.asarray(scene.lighting.sun_direction, dtype=np.float64)
+    spec.worldbody.add_light(
+        name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, dir=(-sun).tolist(), pos=(3.0 * sun).tolist()
+    )
+
+    # the video camera rides a mocap body that each keyframe moves
+    cam_pos, cam_quat = _camera_poses(scene)
+    cam_body = spec.worldbody.add_body(name=CAMERA_BODY, mocap=True, pos=cam_pos[frame].tolist(), quat=cam_quat[frame].tolist())
+    fy = float(scene.camera.K[frame, 1, 1])
+    cam_body.add_camera(name="video", fovy=float(np.degrees(2.0 * np.arctan(0.5 * scene.camera.height / fy))))
+
+    report: dict = {"names": dict(sorted(names.items())), "frame": frame, "mass": {}, "deformables": {}, "warnings": []}
+    deformation: dict[str, np.ndarray] = {}
+    flex_nodes: dict[str, tuple] = {}
+    for inst in scene.instances:
+        name = names[inst.label]
+        pose = inst.poses[frame]
+        rgba = base_rgba(inst.mesh)
+        material = spec.add_material(name=f"{name}_material", rgba=rgba.tolist())
+        if inst.mesh.vertex_colors is not None and np.ptp(inst.mesh.vertex_colors, axis=0).any():
+            report["warnings"].append(
+                f"{inst.label!r}: MuJoCo has no per-vertex colours; its mean vertex colour is used"
+            )
+        if inst.motion == Motion.DEFORMABLE:
+            body = spec.worldbody.add_body(name=name, mocap=True, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
+            points, tets = tetrahedralize(inst.mesh, edge_length_fac=config.flex.edge_length_fac, cache_dir=cache)
+            flex = add_flex(spec, body, name, inst, points, tets, config.flex)
+            flex.material = material.name
+            deformation[name] = inst.vertices
+            flex_nodes[name] = (inst, points)
+            report["mass"][inst.label] = inst.effective_mass()
+            report["deformables"][inst.label] = {
+                "flex": name,
+                "dof": config.flex.dof,
+                "cellcount": list(config.flex.cellcount),
+                "n_points": len(points),
+                "n_tets": len(tets),
+                "young": config.flex.young,
+                "poisson": config.flex.poisson,
+                "damping": config.flex.damping,
+            }
+            continue
+        props = mass_properties(inst)
+        body = spec.worldbody.add_body(name=name, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
+        body.explicitinertial = True
+        body.mass = props.mass
+        body.ipos = props.com.tolist()
+        tensor = props.inertia
+        body.fullinertia = [tensor[0, 0], tensor[1, 1], tensor[2, 2], tensor[0, 1], tensor[0, 2], tensor[1, 2]]
+        report["mass"][inst.label] = props.mass
+        if not (fix_static and inst.motion == Motion.STATIC):
+            body.add_freejoint(name=f"{name}_free")
+        mesh = inst.mesh
+        if mesh.texture is not None:
+            tex = spec.add_texture(
+                name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D, file=_asset(assets, texture_png(mesh), "png")
+            )
+            material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+            material.rgba = [1.0, 1.0, 1.0, 1.0]
+        visual = spec.add_mesh(name=f"{name}_visual", file=_asset(assets, _obj_bytes(mesh.vertices, mesh.faces, mesh.uv), "obj"))
+        # shell inertia: MuJoCo never fails on a thin visual mesh ("mesh volume is too small")
+        visual.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+        body.add_geom(
+            name=f"{name}_visual",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=visual.name,
+            material=material.name,
+            group=config.visual_group,
+            contype=0,
+            conaffinity=0,
+            density=0,
+        )
+        for k, (hv, hf) in enumerate(hulls[inst.label].hulls):
+            hull = spec.add_mesh(name=f"{name}_hull_{k:03d}", file=_asset(assets, _obj_bytes(hv, hf), "obj"))
+            hull.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+            body.add_geom(
+                name=f"{name}_collision_{k:03d}",
+                type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=hull.name,
+                group=config.collision_group,
+                friction=[inst.friction, 0.005, 0.0001],
+                rgba=[*rgba[:3], 0.5],
+                density=0,
+            )
+    if deformation:
+        spec.add_text(name="ovow_deformation", data=DEFORMATION_FILE)
+    spec.assets = assets
+    _add_keyframes(spec, scene, names, flex_nodes, cam_pos, cam_quat, config)
+    report["keyframes"] = scene.n_frames
+    report["integrator"] = integrator
+    report["collision"] = collision_report({label: hulls[label] for label in scene.labels})
+    report["deformation"] = deformation
+    return spec, report
+
+
+def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, config: MjcfConfig) -> None:
+    """One key per video frame; addresses come from a first compile of the spec."""
+    from ovow.export.flex import node_displacements
+
+    model = spec.compile()
+    qpos = np.tile(model.qpos0, (scene.n_frames, 1))
+    qvel = np.zeros((scene.n_frames, model.nv))
+    mpos = np.tile(model.body_pos[model.body_mocapid >= 0][np.argsort(model.body_mocapid[model.body_mocapid >= 0])], (scene.n_frames, 1, 1))
+    mquat = np.tile(model.body_quat[model.body_mocapid >= 0][np.argsort(model.body_mocapid[model.body_mocapid >= 0])], (scene.n_frames, 1, 1))
+
+    def body_id(name: str) -> int:
+        return model.body(name).id
+
+    mpos[:, model.body_mocapid[body_id(CAMERA_BODY)]] = cam_pos
+    mquat[:, model.body_mocapid[body_id(CAMERA_BODY)]] = cam_quat
+    for inst in scene.instances:
+        name = names[inst.label]
+        bid = body_id(name)
+        if inst.motion == Motion.DEFORMABLE:
+            mid = model.body_mocapid[bid]
+            mpos[:, mid] = inst.poses[:, :3, 3]
+            mquat[:, mid] = _quat_wxyz(inst.poses[:, :3, :3])
+            _, points = flex_nodes[name]
+            disp = node_displacements(inst, points, config.flex)
+            vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if scene.n_frames > 1 else np.zeros_like(disp)
+            n = int(np.prod(config.flex.nodes_per_axis()))
+            for idx in range(n):
+                i, rem = divmod(idx, config.flex.nodes_per_axis()[1] * config.flex.nodes_per_axis()[2])
+                j, k = divmod(rem, config.flex.nodes_per_axis()[2])
+                node = model.body(f"{name}_{i}_{j}_{k}")
+                adr = model.jnt_qposadr[node.jntadr[0]]
+                vadr = model.jnt_dofadr[node.jntadr[0]]
+                qpos[:, adr : adr + 3] = disp[:, idx]
+                qvel[:, vadr : vadr + 3] = vel[:, idx]
+            continue
+        if model.body_jntnum[bid] == 0:  # welded static body
+            continue
+        jnt = model.body_jntadr[bid]
+        adr, vadr = model.jnt_qposadr[jnt], model.jnt_dofadr[jnt]
+        qpos[:, adr : adr + 3] = inst.poses[:, :3, 3]
+        quat = _quat_wxyz(inst.poses[:, :3, :3])
+        qpos[:, adr + 3 : adr + 7] = quat
+        lin, ang = _velocities(inst.poses, scene.fps)
+        qvel[:, vadr : vadr + 3] = lin
+        qvel[:, vadr + 3 : vadr + 6] = ang
+    for t in range(scene.n_frames):
+        spec.add_key(
+            name=f"frame_{t:04d}",
+            time=t / scene.fps,
+            qpos=qpos[t].tolist(),
+            qvel=qvel[t].tolist(),
+            mpos=mpos[t].ravel().tolist(),
+            mquat=mquat[t].ravel().tolist(),
+        )
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _full_precision_xml(spec, xml: str) -> str:
+    """``xml`` with body poses, inertials and keyframes rewritten from ``spec`` at float64 precision."""
+    root = ET.fromstring(xml)
+    for elem in root.iter("body"):
+        name = elem.get("name")
+        body = spec.body(name) if name else None
+        if body is None:
+            continue
+        if "pos" in elem.attrib or np.any(body.pos):
+            elem.set("pos", _vec(body.pos))
+        if "quat" in elem.attrib or np.any(body.quat[1:]):
+            elem.set("quat", _vec(body.quat))
+        inertial = elem.find("inertial")
+        if inertial is not None and body.explicitinertial and not np.isnan(body.fullinertia[0]):
+            for attr in ("quat", "diaginertia"):
+                inertial.attrib.pop(attr, None)
+            inertial.set("pos", _vec(body.ipos))
+            inertial.set("mass", _num(body.mass))
+            inertial.set("fullinertia", _vec(body.fullinertia))
+    for elem in root.iter("key"):
+        key = spec.key(elem.get("name"))
+        elem.set("time", _num(key.time))
+        for attr in ("qpos", "qvel", "mpos", "mquat"):
+            values = getattr(key, attr)
+            if len(values):
+                elem.set(attr, _vec(values))
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def write_mjcf(
+    scene: Scene,
+    folder: Path,
+    hulls: dict,
+    *,
+    frame: int = 0,
+    fix_static: bool = False,
+    cache_dir=None,
+    config: MjcfConfig | None = None,
+) -> dict:
+    """Write ``scene.xml``, ``assets/`` (and ``deformation.npz``) into the existing ``folder`` (not atomic:
+    see :func:`to_mjcf`). Arguments as for :func:`build_spec`; returns its JSON-able report plus ``files``."""
+    spec, report = build_spec(scene, frame=frame, fix_static=fix_static, cache_dir=cache_dir, hulls=hulls, config=config)
+    folder = Path(folder)
+    (folder / ASSET_DIR).mkdir(parents=True, exist_ok=True)
+    files = ["scene.xml"]
+    for name, data in sorted(spec.assets.items()):
+        (folder / ASSET_DIR / name).write_bytes(data)
+        files.append(f"{ASSET_DIR}/{name}")
+    (folder / "scene.xml").write_text(_full_precision_xml(spec, spec.to_xml()), encoding="utf-8")
+    deformation = report.pop("deformation")
+    if deformation:
+        arrays = {}
+        for inst in scene.instances:
+            name = report["names"][inst.label]
+            if name in deformation:
+                arrays[f"{name}/vertices"] = deformation[name]
+                arrays[f"{name}/faces"] = inst.mesh.faces
+        # np.savez stamps zip members with the current time; a fixed-date writer keeps the bytes stable
+        _savez_deterministic(folder / DEFORMATION_FILE, arrays)
+        files.append(DEFORMATION_FILE)
+    report["files"] = sorted(files)
+    return report
+
+
+def _savez_deterministic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez`` layout (readable by ``np.load``) with fixed zip timestamps and sorted members."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            zf.writestr(info, buf.getvalue())
+
+
+def to_mjcf(
+    scene: Scene,
+    out,
+    *,
+    frame: int = 0,
+    fix_static: bool = False,
+    collision="default",
+    cache_dir=None,
+    hulls: dict | None = None,
+    config: MjcfConfig | None = None,
+) -> Path:
+    """Export ``scene`` as MJCF into the new folder ``out`` (atomically) and return ``out/scene.xml``.
+
+    Arguments as for :func:`build_spec`. ``out/export_report.json`` records names, masses,
+    hull methods, counts and times, fallbacks and warnings.
+    """
+    from ovow.export.collision import resolve_cache_dir, scene_hulls
+    from ovow.io.atomic import atomic_dir
+
+    cache = resolve_cache_dir(cache_dir)
+    if hulls is None:
+        hulls = scene_hulls(scene, collision, cache_dir=cache)
+    out = Path(out)
+    with atomic_dir(out) as tmp:
+        mjcf = write_mjcf(scene, tmp, hulls, frame=frame, fix_static=fix_static, cache_dir=cache, config=config)
+        collision_info = mjcf.pop("collision")
+        report = {"format": ["mjcf"], "mjcf": mjcf, "collision": collision_info}
+        (tmp / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return out / "scene.xml"
+
+
+def load_mujoco(
+    scene: Scene,
+    *,
+    frame: int = 0,
+    fix_static: bool = False,
+    collision="default",
+    cache_dir=None,
+    hulls: dict | None = None,
+    config: MjcfConfig | None = None,
+):
+    """``(MjModel, MjData)`` of ``scene`` without writing files, data reset to keyframe ``frame``.
+
+    Arguments as for :func:`build_spec`.
+    """
+    from ovow._mujoco import import_mujoco
+
+    mujoco = import_mujoco()
+    spec, report = build_spec(
+        scene, frame=frame, fix_static=fix_static, collision=collision, cache_dir=cache_dir, hulls=hulls, config=config
+    )
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, report["frame"])
+    mujoco.mj_forward(model, data)
+    return model, data

@@ -1,0 +1,110 @@
+"""Defaults of stage 4 (assembly) and of the MuJoCo verification, in one place each.
+
+Every length tolerance of the assembly is a fraction of the scene diagonal (the AABB
+diagonal of all objects over all frames, :attr:`ovow.Scene.diagonal`), as in the paper
+(section 3.4). Every field is overridable: ``assemble(scene, eps=0.004)``,
+``AssemblyConfig(n_asm=5)``, or ``ovow assemble --eps 0.004`` on the command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from ovow.errors import OvowError
+
+
+@dataclass(frozen=True)
+class AssemblyConfig:
+    """Physics-grounded assembly (paper section 3.4, eq. 10-13)."""
+
+    n_plane: int = 5
+    """N_plane: ground candidates extracted by iterative RANSAC (paper: 5)."""
+    p_contact: float = 0.03
+    """p: contact proximity is the median of the bottom p of |distance| (paper: 3 %)."""
+    p_bot: float = 0.10
+    """p_bot: fraction of an object's points forming its bottom set B_i^t (eq. 11; paper: 10 %)."""
+    eps: float = 0.002
+    """epsilon: contact tolerance, fraction of the scene diagonal (eq. 12; paper: 0.2 %)."""
+    delta_max: float = 0.02
+    """delta_max: cap on downward settling per correction, fraction of the diagonal (eq. 12; paper: 2 %)."""
+    tau_contact: float = 0.03
+    """tau_contact: inter-object contact distance, fraction of the diagonal (eq. 13; paper: 3 %)."""
+    n_asm: int = 2
+    """N_asm: assembly passes per frame, to resolve cascading support (paper: 2)."""
+    plane_threshold: float = 0.005
+    """RANSAC inlier band, fraction of the diagonal (not in the paper; depth noise sets it)."""
+    ransac_iterations: int = 2000
+    """RANSAC iterations per candidate plane (Open3D ``segment_plane``)."""
+    above_slack: float = 0.05
+    """Candidates whose above-plane ratio r_j is within this of the best compete on contact proximity."""
+    cap_static: bool = False
+    """Apply delta_max to static objects too. The cap exists so a mover seen in flight is not
+    snapped down; a static object is never in flight, so by default it settles fully (extension)."""
+    smooth_lambda: float = 10.0
+    """Weight of second differences (per frame^2) when smoothing a mover's corrections over time;
+    0 applies the per-frame corrections as they are (extension: the paper corrects each frame alone)."""
+    n_samples: int = 2000
+    """Surface samples per object added to its vertices for contact queries, so coarse meshes
+    (an 8-vertex box) still expose their faces to the nearest-surface search of eq. 13."""
+    support_min_normal_z: float = 0.5
+    """An object surface supports another only where its normal has z >= this (cos 60 deg)."""
+    ground: str = "auto"
+    """'auto': RANSAC on the cloud (or the objects' points when none is given); 'scene': keep scene.ground."""
+    seed: int = 0
+    """Seed of RANSAC and of the surface sampling (assembly is deterministic)."""
+
+    def __post_init__(self):
+        problems = []
+        for name in ("p_contact", "p_bot"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "above_slack", "smooth_lambda"):
+            if not getattr(self, name) >= 0.0:
+                problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("n_plane", "n_asm", "ransac_iterations"):
+            if int(getattr(self, name)) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_samples < 0:
+            problems.append(f"n_samples must be >= 0, got {self.n_samples}")
+        if self.ground not in ("auto", "scene"):
+            problems.append(f"ground must be 'auto' or 'scene', got {self.ground!r}")
+        if problems:
+            raise OvowError("invalid assembly config: " + "; ".join(problems) + " (see ovow.physics.config)")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Thresholds of the MuJoCo stability check (:func:`ovow.physics.verify.verify`).
+
+    The paper reports "simulation stability" and "valid scenes" (Tab. 4) without
+    numeric definitions; these are ovow's, documented in :mod:`ovow.physics.verify`.
+    """
+
+    max_displacement: float = 0.02
+    """Stable: no object's centre moves more than this (m) at any time of the run (2 cm)."""
+    max_rotation_deg: float = 10.0
+    """Stable: no object turns more than this (degrees) at any time of the run."""
+    rest_speed: float = 0.01
+    """At rest: final linear speed below this (m/s) ..."""
+    rest_angular_speed: float = 0.1
+    """... and final angular speed below this (rad/s)."""
+    contact_tol: float = 0.004
+    """Valid: initial penetration and float gap at most this (m), the contact band of a valid scene."""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            if not getattr(self, f.name) > 0:
+                raise OvowError(f"invalid verify config: {f.name} must be > 0, got {getattr(self, f.name)}")
+
+
+def with_overrides(config, overrides: dict[str, Any]):
+    """``config`` with fields replaced; an unknown name raises an error listing the valid ones."""
+    names = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise OvowError(
+            f"unknown {type(config).__name__} option(s) {unknown}; valid options are {sorted(names)}"
+        )
+    return dataclasses.replace(config, **overrides)

@@ -1,0 +1,219 @@
+"""Contact projection (paper eq. 11-12) and inter-object support (eq. 13) in a gravity-aligned world.
+
+The world here is already aligned (ground z = 0, +Z up), so the signed distance to the
+ground of a point is its z. Corrections move objects along the gravity axis only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ovow.errors import require
+from ovow.scene import Mesh
+
+
+def mesh_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals (F, 3) and area-weighted unit vertex normals (V, 3) of a triangle mesh."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], cross)
+    fn = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    return fn, vn
+
+
+class ContactCloud:
+    """The points of one object that take part in contact: its vertices plus surface samples.
+
+    Samples are drawn once (area-uniform, seeded) and kept as barycentric coordinates,
+    so a deformable object's samples follow its surface from frame to frame.
+
+    Parameters
+    ----------
+    mesh : the object's mesh (object frame, metres)
+    n_samples : surface samples added to the vertices
+    seed : sampling seed
+    """
+
+    def __init__(self, mesh: Mesh, n_samples: int, seed: int):
+        self.faces = mesh.faces
+        if n_samples > 0:
+            trimesh = require("trimesh", "contact sampling")
+            tm = mesh.to_trimesh()
+            points, self._face = trimesh.sample.sample_surface(tm, n_samples, seed=seed)
+            self._bary = trimesh.triangles.points_to_barycentric(tm.triangles[self._face], points)
+        else:
+            self._face = np.zeros(0, np.int64)
+            self._bary = np.zeros((0, 3))
+        tri = mesh.vertices[mesh.faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        #: typical distance (m) between neighbouring contact points: how far off the
+        #: nearest point may lie sideways and still be "directly below"
+        self.spacing = float(2.0 * np.sqrt(area / (len(mesh.vertices) + len(self._face))))
+
+        self._rigid: LocalCloud | None = None
+
+    def points_normals(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (P, 3) and outward unit normals (P, 3) in the object frame for these vertices (V, 3)."""
+        fn, vn = mesh_normals(vertices, self.faces)
+        tri = vertices[self.faces[self._face]]
+        samples = np.einsum("pk,pkd->pd", self._bary, tri)
+        return np.concatenate([vertices, samples]), np.concatenate([vn, fn[self._face]])
+
+    def local(self, vertices: np.ndarray, rigid: bool) -> LocalCloud:
+        """The object-frame cloud for these vertices; a rigid shape's (and its KD-tree) is built once."""
+        if rigid and self._rigid is not None:
+            return self._rigid
+        cloud = LocalCloud(*self.points_normals(vertices), self.spacing)
+        if rigid:
+            self._rigid = cloud
+        return cloud
+
+
+@dataclass
+class LocalCloud:
+    """Contact points of an object in its own frame, with a KD-tree built on first use."""
+
+    points: np.ndarray
+    """(P, 3) object frame, metres"""
+    normals: np.ndarray
+    """(P, 3) outward unit normals, object frame"""
+    spacing: float
+    """typical neighbour distance (m)"""
+    _tree: object = field(default=None, repr=False)
+
+    def tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+
+@dataclass
+class Body:
+    """One object at one frame, as the settling loop sees it.
+
+    The world position of a point ``p`` of ``cloud`` is ``R @ p + t + [0, 0, dz]``, where
+    ``dz`` is the correction found so far; ``cap`` is its settling cap delta_max (m).
+    """
+
+    label: str
+    cloud: LocalCloud
+    R: np.ndarray
+    t: np.ndarray
+    movable: bool
+    cap: float
+    dz: float = 0.0
+
+    def z(self) -> np.ndarray:
+        return self.cloud.points @ self.R[2] + self.t[2] + self.dz
+
+    def world(self, idx: np.ndarray) -> np.ndarray:
+        p = self.cloud.points[idx] @ self.R.T + self.t
+        p[:, 2] += self.dz
+        return p
+
+    def world_bounds(self) -> np.ndarray:
+        """(2, 3) world AABB (of the object-frame box's corners, so slightly loose)."""
+        lo, hi = self.cloud.points.min(axis=0), self.cloud.points.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        w = corners @ self.R.T + self.t
+        w[:, 2] += self.dz
+        return np.stack([w.min(axis=0), w.max(axis=0)])
+
+
+@dataclass
+class Settled:
+    """What settling one frame found for one body."""
+
+    dz: float
+    """total correction along +Z (m), all passes"""
+    lower: float
+    """smallest correction (m) that keeps penetration of the final support within eps"""
+    support: str
+    """'ground' or the label of the supporting object (last pass)"""
+    gap: float
+    """signed gap to the support before any correction (m); negative = penetration"""
+
+
+def bottom_indices(z: np.ndarray, p_bot: float) -> np.ndarray:
+    """Indices of the bottom set (eq. 11): the points at or below the ``p_bot`` quantile of height."""
+    k = max(1, int(np.ceil(p_bot * len(z))))
+    return np.argpartition(z, k - 1)[:k]
+
+
+def correction(d_min: float, eps: float, cap: float) -> float:
+    """Gravity-axis correction of eq. 12 for the lowest signed distance ``d_min`` (m)."""
+    if d_min < -eps:  # penetration
+        return -(d_min + eps)
+    if d_min > eps:  # floating, settling capped at delta_max
+        return -min(d_min - eps, cap)
+    return 0.0
+
+
+def support_gap(bottom: np.ndarray, body: Body, tau: float, min_normal_z: float) -> float:
+    """Smallest vertical gap (m) from world points ``bottom`` (B, 3) to the upward surface of ``body`` (eq. 13).
+
+    Only bottom points within ``tau`` of the body's surface count (KD-tree nearest
+    surface point), only where that surface faces up and lies under the point (not
+    beside it: a mug next to a plate is not on the plate); the gap is the signed distance
+    to the local tangent plane measured along +Z. ``inf`` when the body gives no support.
+    """
+    lo, hi = body.world_bounds()
+    blo, bhi = bottom.min(axis=0), bottom.max(axis=0)
+    if (blo[:2] > hi[:2] + tau).any() or (bhi[:2] < lo[:2] - tau).any() or blo[2] > hi[2] + tau or bhi[2] < lo[2] - tau:
+        return np.inf
+    local = bottom - body.t
+    local[:, 2] -= body.dz
+    local = local @ body.R  # R^T (p - t)
+    cloud = body.cloud
+    dist, nn = cloud.tree().query(local, distance_upper_bound=tau)
+    hit = np.isfinite(dist)
+    if not hit.any():
+        return np.inf
+    nn = nn[hit]
+    n_local = cloud.normals[nn]
+    nz = n_local @ body.R[2]  # z of the world normal
+    delta = local[hit] - cloud.points[nn]
+    offset = np.einsum("ij,ij->i", delta, n_local)
+    sideways = np.linalg.norm(delta - offset[:, None] * n_local, axis=1)
+    under = (nz >= min_normal_z) & (sideways <= cloud.spacing)
+    if not under.any():
+        return np.inf
+    return float((offset[under] / nz[under]).min())
+
+
+def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_asm: int, min_normal_z: float) -> list[Settled]:
+    """Contact projection with inter-object support for one frame (eq. 11-13), ``n_asm`` passes.
+
+    Bodies are processed from the lowest bottom up; each one is settled onto the ground
+    or onto the closest upward surface of a body processed before it in the same pass.
+    Bodies with ``movable=False`` act as supports only. Mutates ``body.dz``.
+    """
+    out: list[Settled | None] = [None] * len(bodies)
+    first_gap = [np.nan] * len(bodies)
+    for _ in range(n_asm):
+        bottoms = [bottom_indices(b.z(), p_bot) for b in bodies]
+        heights = [float(b.z()[idx].min()) for b, idx in zip(bodies, bottoms)]
+        settled: list[Body] = []
+        for i in np.argsort(heights, kind="stable"):
+            body = bodies[i]
+            if body.movable:
+                bottom = body.world(bottoms[i])
+                d_min, support = float(bottom[:, 2].min()), "ground"
+                for other in settled:
+                    gap = support_gap(bottom, other, tau, min_normal_z)
+                    if gap < d_min:
+                        d_min, support = gap, other.label
+                if np.isnan(first_gap[i]):
+                    first_gap[i] = d_min
+                before = body.dz
+                body.dz += correction(d_min, eps, body.cap)
+                out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i])
+            settled.append(body)
+    return out

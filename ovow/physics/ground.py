@@ -1,0 +1,212 @@
+"""Ground plane estimation (paper section 3.4, eq. 10) and alignment of the world to z = 0, +Z up."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ovow.errors import AssemblyError, require
+from ovow.physics.config import AssemblyConfig
+from ovow.scene import Camera, Ground, Scene, invert_se3
+
+
+def plane_candidates(points: np.ndarray, n_plane: int, threshold: float, iterations: int, seed: int) -> list[dict]:
+    """Up to ``n_plane`` planes found by iterative RANSAC, each one's inliers removed before the next.
+
+    Parameters
+    ----------
+    points : (N, 3) float64, world, metres
+    threshold : inlier distance (m)
+
+    Returns
+    -------
+    list of ``{"normal": (3,), "offset": float, "inliers": int}`` with unit normals, in RANSAC order.
+    """
+    o3d = require("open3d", "ground plane estimation")
+    o3d.utility.random.seed(int(seed))
+    remaining = np.asarray(points, np.float64)
+    planes = []
+    for _ in range(n_plane):
+        if len(remaining) < 3:
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+        model, inliers = pcd.segment_plane(float(threshold), 3, int(iterations))
+        model = np.asarray(model, np.float64).ravel()
+        norm = np.linalg.norm(model[:3])
+        if len(inliers) < 3 or norm < 1e-12:
+            break
+        planes.append({"normal": model[:3] / norm, "offset": float(model[3] / norm), "inliers": len(inliers)})
+        keep = np.ones(len(remaining), bool)
+        keep[np.asarray(inliers)] = False
+        remaining = remaining[keep]
+    return planes
+
+
+def hull_band(points: np.ndarray, band: float) -> np.ndarray:
+    """The points within ``band`` (m) of the boundary of their convex hull, (M, 3).
+
+    Without a scene cloud the ground must be found among the objects' own points, where
+    a tilted plane slicing through curved surfaces can hold more RANSAC inliers than the
+    sparse contact layer. The plane every object rests on supports their union, so its
+    contact points lie on the union's convex hull; searching only the hull's boundary
+    leaves RANSAC the support planes to choose from.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        eq = ConvexHull(points).equations  # (F, 4): n . x + d <= 0 inside, n outward
+    except QhullError:  # flat or degenerate: every point is on the boundary
+        return points
+    depth = np.full(len(points), np.inf)
+    for start in range(0, len(points), 4096):  # chunks keep the (chunk, F) matrix small
+        chunk = points[start : start + 4096]
+        depth[start : start + 4096] = np.min(-(chunk @ eq[:, :3].T + eq[:, 3]), axis=1)
+    return points[depth <= band]
+
+
+def orient_up(normal: np.ndarray, offset: float, camera: Camera) -> tuple[np.ndarray, float]:
+    """Camera-up prior (eq. 10): flip the plane when its normal points down in the images.
+
+    The camera is OpenCV (+Y down), so a floor normal seen from above has a negative y
+    component in camera coordinates; the median over frames decides.
+    """
+    normal_cam_y = camera.world_to_camera[:, 1, :3] @ normal
+    if np.median(normal_cam_y) > 0:
+        return -normal, -offset
+    return normal, offset
+
+
+def score_plane(normal: np.ndarray, offset: float, objects: list[np.ndarray], eps: float, p: float) -> tuple[float, float]:
+    """Above-plane ratio r_j and contact proximity d~_j of one candidate (section 3.4).
+
+    r_j is the fraction of all object points with signed distance >= -eps. The contact
+    proximity is the median of the bottom ``p`` of |distance|, taken per object and then
+    the median over objects: the ground touches most objects, while the face of a single
+    box (which the pooled statistic cannot tell from the ground) touches one.
+
+    Parameters
+    ----------
+    objects : list of (N_i, 3) float64 world points, one array per object
+    """
+    signed = [pts @ normal + offset for pts in objects]
+    pooled = np.concatenate(signed)
+    ratio = float((pooled >= -eps).mean())
+    proximity = []
+    for d in signed:
+        a = np.abs(d)
+        k = max(1, int(np.ceil(p * len(a))))
+        proximity.append(float(np.median(np.partition(a, k - 1)[:k])))
+    return ratio, float(np.median(proximity))
+
+
+def estimate_ground(
+    points: np.ndarray,
+    objects: list[np.ndarray],
+    camera: Camera,
+    diagonal: float,
+    config: AssemblyConfig,
+) -> tuple[Ground, dict]:
+    """The ground plane of the scene: RANSAC candidates, oriented and scored (eq. 10).
+
+    Parameters
+    ----------
+    points : (N, 3) float64 world points searched for planes (the scene cloud, or object points)
+    objects : list of (N_i, 3) float64 world points of the (static) objects, used for scoring;
+        a candidate must touch them (contact proximity <= tau_contact) to be chosen, when one does
+    camera : the scene camera (for the camera-up prior)
+    diagonal : scene diagonal (m); tolerances are fractions of it
+
+    Returns
+    -------
+    (Ground, info) where info records every candidate and the one chosen.
+    """
+    band = config.plane_threshold * diagonal
+    planes = plane_candidates(points, config.n_plane, band, config.ransac_iterations, config.seed)
+    if not planes:
+        raise AssemblyError(
+            f"no ground plane found in {len(points)} points; pass the scene point cloud (cloud=..., "
+            "or --cloud FILE) or use ground='scene' to keep the scene's ground"
+        )
+    # a candidate is known to within its RANSAC band, so "above" allows that much (eps at least)
+    tol = max(config.eps * diagonal, band)
+    for plane in planes:
+        plane["normal"], plane["offset"] = orient_up(plane["normal"], plane["offset"], camera)
+        plane["above_ratio"], plane["proximity_m"] = score_plane(
+            plane["normal"], plane["offset"], objects, tol, config.p_contact
+        )
+    # jointly: a support plane touches the objects (proximity within tau_contact), the
+    # highest above-plane ratios among those compete, and the closest contact wins
+    touching = [i for i, p in enumerate(planes) if p["proximity_m"] <= config.tau_contact * diagonal]
+    pool = touching or list(range(len(planes)))
+    best_ratio = max(planes[i]["above_ratio"] for i in pool)
+    contenders = [i for i in pool if planes[i]["above_ratio"] >= best_ratio - config.above_slack]
+    chosen = min(contenders, key=lambda i: planes[i]["proximity_m"])
+    normal, offset = _refine(points, planes[chosen]["normal"], planes[chosen]["offset"], config, diagonal)
+    info = {
+        "chosen": chosen,
+        "candidates": [
+            {
+                "normal": p["normal"].tolist(),
+                "offset": p["offset"],
+                "inliers": p["inliers"],
+                "above_ratio": p["above_ratio"],
+                "proximity_m": p["proximity_m"],
+            }
+            for p in planes
+        ],
+    }
+    return Ground(normal, offset), info
+
+
+def _refine(points: np.ndarray, normal: np.ndarray, offset: float, config: AssemblyConfig, diagonal: float):
+    """The chosen plane refitted by RANSAC in bands 5x and 25x narrower around it.
+
+    The wide band that finds the plane also takes in points just above it (the lowest
+    ring of a sphere, depth noise), and a slightly tilted plane through them can hold more
+    inliers than the true contact layer; narrower bands keep the contact layer only. A
+    narrower fit is kept while it still holds a fifth of the band's points (on noisy
+    depth the layer is thicker than the band and the wider fit stays).
+    """
+    band = config.plane_threshold * diagonal
+    for _ in range(2):
+        near = points[np.abs(points @ normal + offset) <= band]
+        band /= 5.0
+        refined = plane_candidates(near, 1, band, config.ransac_iterations, config.seed)
+        if not refined or refined[0]["inliers"] < 0.2 * len(near):
+            break
+        n2, d2 = refined[0]["normal"], refined[0]["offset"]
+        if np.dot(n2, normal) < 0:
+            n2, d2 = -n2, -d2
+        if np.dot(n2, normal) < np.cos(np.radians(5.0)):
+            break
+        normal, offset = n2, d2
+    return normal, offset
+
+
+def alignment(ground: Ground) -> np.ndarray:
+    """(4, 4) rigid transform taking ``ground`` to z = 0 with its normal to +Z.
+
+    The rotation is the smallest one taking the normal to +Z (no spin about the
+    vertical), then the plane is shifted to z = 0.
+    """
+    from scipy.spatial.transform import Rotation
+
+    up = np.array([0.0, 0.0, 1.0])
+    n = ground.normal
+    if np.dot(n, up) < -1 + 1e-12:  # antiparallel: any half turn about a horizontal axis
+        R = Rotation.from_rotvec(np.pi * np.array([1.0, 0.0, 0.0])).as_matrix()
+    else:
+        R = Rotation.align_vectors(up[None], n[None])[0].as_matrix()
+    T = np.eye(4)
+    T[:3, :3] = R
+    # a point x on the plane has n.x = -offset, so (R x)_z = -offset
+    T[2, 3] = ground.offset
+    return T
+
+
+def apply_alignment(scene: Scene, T: np.ndarray) -> Scene:
+    """The scene moved rigidly by ``T`` (4, 4): poses := T @ poses, extrinsics := E @ inv(T), ground := z = 0."""
+    instances = [dataclasses.replace(inst, poses=T @ inst.poses) for inst in scene.instances]
+    camera = dataclasses.replace(scene.camera, world_to_camera=scene.camera.world_to_camera @ invert_se3(T))
+    return dataclasses.replace(scene, instances=tuple(instances), camera=camera, ground=Ground())

@@ -1,0 +1,447 @@
+"""Stage 4 (paper section 3.2, classical default): a watertight mesh per static/rigid object.
+
+The paper inpaints the anchor view and lifts it with an image-to-3D model. Without those
+weights we build the solid from the depth itself, on one voxel grid in the object's frame:
+
+1. **Views.** The anchor frame (largest mask) and up to ``max_views`` frames where the object
+   is seen and where its pose relative to the anchor is known (``poses_world``) or checked to
+   be unchanged (no view may see through the anchor surface).
+2. **Fusion and carving.** Every candidate voxel is projected into every view. Inside the
+   object's mask the signed distance ``D - z`` is fused into a TSDF (mask-gated, truncated).
+   Anywhere in the image a voxel lying in front of the measured surface is free space and is
+   carved. Candidates are the voxels inside the anchor's (dilated) mask frustum and above the
+   support plane, so what stays is the visible surface plus everything hidden behind it down
+   to the support (objects rest on something).
+3. **Completion of the hidden side.** A single view leaves a "shadow" wedge behind the object.
+   Objects resting on a support are, as a rule, symmetric under a half turn about a vertical
+   axis (boxes, cylinders, bowls, bottles, balls), so the hidden side is the reflection of the
+   seen side: keep ``H ∩ rot180(H)`` (``H`` = not carved), plus the band just behind the
+   observed surface so that asymmetric parts that were seen (a mug handle) survive. The axis
+   is the one that keeps the reflected observed surface inside ``H`` with the least volume.
+4. **Surface.** The occupancy's signed distance, replaced by the fused TSDF where the surface
+   was observed, goes through marching cubes (VTK flying edges); then the largest component,
+   Taubin smoothing (no shrinking), quadric decimation to ``max_vertices``, and a manifold
+   check with manifold3d. Vertex colours come from the views that see each vertex.
+
+The object frame is centred on the mesh's bounding box, with the axes of the fusion frame
+(world axes for static objects, the ``poses_world`` object axes for movers).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ovow.errors import InputError, ReconstructionError, require
+from ovow.recon.geometry import backproject, project, transform
+from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
+
+log = logging.getLogger("ovow.recon")
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Defaults of the mesh stage (lengths in metres unless said otherwise)."""
+
+    voxel_fraction: float = 1 / 40  #: voxel size as a fraction of the object's largest observed extent
+    voxel_min: float = 0.002  #: floor on the voxel size (thin parts of 4 cm objects survive)
+    voxel_max: float = 0.005  #: ceiling on the voxel size (keeps 40 cm objects at <= 5 mm)
+    max_views: int = 12  #: frames fused and carved besides the anchor (evenly spread)
+    trunc_voxels: float = 3.0  #: TSDF truncation distance, in voxels
+    carve_margin_voxels: float = 1.5  #: a voxel is free when at least this far in front of the measured depth
+    mask_dilation_px: int = 2  #: the anchor mask frustum is grown by this many pixels (mask edge error)
+    consistency_tol: float = 0.01  #: a view sees "through" the anchor surface when deeper by this (m)
+    max_see_through: float = 0.05  #: views seeing through more of the anchor surface than this fraction are not used
+    symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
+    smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
+    max_vertices: int = 5000  #: vertex budget after quadric decimation
+    pad_fraction: float = 0.6  #: grid margin around the observed points, fraction of the extent (hidden depth)
+    min_points: int = 30  #: fewest valid masked depth pixels at the anchor to attempt a mesh
+
+
+def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, support: Ground | None = None,
+                     poses_world: np.ndarray | None = None, config: MeshConfig = MeshConfig()
+                     ) -> tuple[Mesh, np.ndarray]:
+    """Watertight mesh of one instance in its object frame, and its object-to-world pose at ``anchor``.
+
+    Parameters
+    ----------
+    seq : :class:`~ovow.io.sequence.Sequence` with depth (metres)
+    camera : :class:`Camera` with ``len(seq)`` frames (K and world-to-camera per frame)
+    masks : (T, H, W) bool, this instance's pixels per frame (all False where unseen)
+    anchor : frame index of the anchor view (the largest mask)
+    support : the plane the object rests on, in world; the unseen underside is filled down to it
+    poses_world : (T, 4, 4) object-to-world motion when already known (rigid movers are fused in
+        their own frame); None: only frames where the object did not move relative to the anchor
+    config : :class:`MeshConfig`
+
+    Returns
+    -------
+    mesh : :class:`Mesh`, watertight, object frame (centred on its bounding box), vertex colours
+    pose : (4, 4) object-to-world at ``anchor``
+    """
+    masks = _check_inputs(seq, camera, masks, anchor, poses_world)
+    # ref = the frame we fuse in: world for static objects, the object's own frame for movers
+    E = camera.world_to_camera
+    ref_to_cam = E.copy() if poses_world is None else E @ np.asarray(poses_world, np.float64)
+    frame0 = seq[anchor]
+    K0 = camera.K[anchor]
+    pts_cam, _ = backproject(frame0.depth, K0, masks[anchor])
+    if len(pts_cam) < config.min_points:
+        raise ReconstructionError(
+            f"frame {anchor} has only {len(pts_cam)} valid depth pixels inside the mask (need {config.min_points}); "
+            "the object is too small or its depth is missing: choose another anchor or check the depth input"
+        )
+    anchor_pts = transform(pts_cam, invert_se3(ref_to_cam[anchor]))
+    ref_to_world = np.eye(4) if poses_world is None else np.asarray(poses_world[anchor], np.float64)
+    up, plane_d = _support_in_ref(support, ref_to_cam[anchor], ref_to_world)
+    views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
+
+    grid = _Grid.around(anchor_pts, up, plane_d, config)
+    occ, field, observed = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, config)
+    if config.symmetric_completion:
+        occ = _complete_by_symmetry(grid, occ, observed, anchor_pts, up)
+    mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
+    colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
+    center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
+    mesh = Mesh(mesh_v - center, mesh_f, vertex_colors=colors)
+    if not mesh.watertight:  # _surface guarantees it; this guards the invariant other stages rely on
+        raise ReconstructionError("mesh stage produced a non-watertight mesh; please report this input")
+    return mesh, ref_to_world @ make_pose(t=center)
+
+
+# --------------------------------------------------------------------------- inputs and views
+
+
+def _check_inputs(seq, camera: Camera, masks, anchor: int, poses_world) -> np.ndarray:
+    if not getattr(seq, "has_depth", False):
+        raise InputError("the mesh stage needs depth; this input has none (an RGB-only path needs a depth backend)")
+    masks = np.asarray(masks)
+    T = len(seq)
+    if masks.ndim != 3 or masks.shape != (T, seq.height, seq.width):
+        raise InputError(f"masks must be (T, H, W) = ({T}, {seq.height}, {seq.width}), got {masks.shape}")
+    if camera.n_frames != T:
+        raise InputError(f"camera has {camera.n_frames} frames but the sequence has {T}")
+    if not 0 <= anchor < T:
+        raise InputError(f"anchor frame {anchor} is outside 0..{T - 1}")
+    if poses_world is not None and np.shape(poses_world) != (T, 4, 4):
+        raise InputError(f"poses_world must be (T, 4, 4) = ({T}, 4, 4), got {np.shape(poses_world)}")
+    masks = masks.astype(bool)
+    if not masks[anchor].any():
+        raise ReconstructionError(f"the mask of the anchor frame {anchor} is empty; the anchor is the largest mask")
+    return masks
+
+
+def _support_in_ref(support: Ground | None, ref_to_cam_anchor: np.ndarray, ref_to_world: np.ndarray):
+    """Up direction (3,) and plane offset in the fusion frame (``up . x + d = 0``; d None: no support)."""
+    if support is None:
+        # no support known: "up" is the anchor camera's -Y (OpenCV y points down), no floor to fill to
+        cam_to_ref = invert_se3(ref_to_cam_anchor)
+        return -cam_to_ref[:3, 1], None
+    R, t = ref_to_world[:3, :3], ref_to_world[:3, 3]
+    n_ref = R.T @ support.normal
+    return n_ref, float(support.offset + support.normal @ t)
+
+
+def _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config: MeshConfig) -> list[int]:
+    """Frames (besides the anchor) to fuse and carve: evenly spread, seen, and consistent with the anchor.
+
+    A view is inconsistent when it sees through the anchor surface (measured depth deeper than
+    the anchor points by ``consistency_tol`` for more than ``max_see_through`` of them): then
+    the object moved relative to the fusion frame, and carving with it would cut it away.
+    """
+    seen = np.flatnonzero(masks.reshape(len(masks), -1).any(axis=1))
+    seen = seen[seen != anchor]
+    if len(seen) == 0 or config.max_views <= 0:
+        return []
+    # consider twice the budget, so rejected views leave room for others
+    candidates = seen[np.unique(np.linspace(0, len(seen) - 1, min(len(seen), 2 * config.max_views)).astype(int))]
+    rng = np.random.default_rng(0)
+    probe = anchor_pts[rng.choice(len(anchor_pts), min(len(anchor_pts), 500), replace=False)]
+    chosen = []
+    for t in candidates:
+        depth = seq[int(t)].depth
+        pc = transform(probe, ref_to_cam[t])
+        rows, cols, z = project(pc, camera.K[t])
+        inside = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+        d = np.zeros_like(z)
+        d[inside] = depth[rows[inside], cols[inside]]
+        measured = inside & (d > 0)
+        if measured.sum() < 0.2 * len(probe):
+            continue
+        see_through = (d[measured] > z[measured] + config.consistency_tol).mean()
+        if see_through <= config.max_see_through:
+            chosen.append(int(t))
+    if len(chosen) > config.max_views:
+        chosen = [chosen[i] for i in np.linspace(0, len(chosen) - 1, config.max_views).astype(int)]
+    return chosen
+
+
+# --------------------------------------------------------------------------- the voxel grid
+
+
+@dataclass
+class _Grid:
+    origin: np.ndarray  # (3,) centre of voxel (0, 0, 0) in the fusion frame
+    voxel: float
+    shape: tuple[int, int, int]
+
+    @classmethod
+    def around(cls, points: np.ndarray, up: np.ndarray, plane_d: float | None, config: MeshConfig) -> _Grid:
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        extent = float(np.max(hi - lo))
+        voxel = float(np.clip(extent * config.voxel_fraction, config.voxel_min, config.voxel_max))
+        pad = config.pad_fraction * extent + 3 * voxel
+        lo, hi = lo - pad, hi + pad
+        if plane_d is not None:
+            # reach down to the support under the observed points, at most one extent + pad below them
+            height = points @ up + plane_d
+            drop = np.clip(height, 0.0, extent + pad)
+            foot = points - drop[:, None] * up
+            lo = np.minimum(lo, foot.min(axis=0) - 3 * voxel)
+            hi = np.maximum(hi, foot.max(axis=0) + 3 * voxel)
+        shape = tuple(int(s) for s in np.ceil((hi - lo) / voxel).astype(int) + 1)
+        return cls(lo, voxel, shape)
+
+    def centers(self, index: np.ndarray) -> np.ndarray:
+        """(N, 3) fusion-frame centres of flat voxel indices (N,)."""
+        ijk = np.stack(np.unravel_index(index, self.shape), axis=1)
+        return self.origin + ijk * self.voxel
+
+    def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat index of the voxel holding each point, and whether it is inside the grid."""
+        ijk = np.rint((points - self.origin) / self.voxel).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
+        flat = np.zeros(len(points), np.int64)
+        flat[inside] = np.ravel_multi_index(tuple(ijk[inside].T), self.shape)
+        return flat, inside
+
+
+def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, config: MeshConfig):
+    """Occupancy (not carved, in the anchor mask frustum, above the support), TSDF and observed flags.
+
+    Returns flat arrays over the grid: ``occ (N,) bool``, ``tsdf (N,) float32`` (in units of the
+    truncation, negative behind the surface) and ``observed (N,) bool`` (TSDF has weight).
+    """
+    cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
+    n = int(np.prod(grid.shape))
+    cand = np.arange(n)
+    pts = grid.centers(cand).astype(np.float32)
+    if plane_d is not None:
+        keep = pts @ up + plane_d > 0.0
+        cand, pts = cand[keep], pts[keep]
+    # the anchor mask frustum bounds the object sideways (and keeps neighbours out of it)
+    kernel = np.ones((2 * config.mask_dilation_px + 1,) * 2, np.uint8)
+    frustum = cv2.dilate(masks[anchor].astype(np.uint8), kernel) > 0
+    rows, cols, z = project(transform(pts, ref_to_cam[anchor]), camera.K[anchor])
+    inside = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+    inside[inside] = frustum[rows[inside], cols[inside]]
+    cand, pts = cand[inside], pts[inside]
+
+    trunc = config.trunc_voxels * grid.voxel
+    margin = config.carve_margin_voxels * grid.voxel
+    carved = np.zeros(len(cand), bool)
+    tsdf_sum = np.zeros(len(cand), np.float64)
+    weight = np.zeros(len(cand), np.float64)
+    # voxels carved far in front of a surface are settled; later views skip them (most of the grid)
+    active = np.arange(len(cand))
+    for t in [anchor, *views]:
+        depth = seq[t].depth
+        rows, cols, z = project(transform(pts[active], ref_to_cam[t]), camera.K[t])
+        vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+        d = np.zeros(len(active), np.float32)
+        d[vis] = depth[rows[vis], cols[vis]]
+        m = np.zeros(len(active), bool)
+        m[vis] = masks[t][rows[vis], cols[vis]]
+        valid = d > 0  # 0 = no reading: says nothing about free space
+        sdf = d - z
+        # free space: the camera saw a surface behind this voxel
+        free = valid & (sdf > margin)
+        carved[active[free]] = True
+        fuse = valid & m & (sdf > -trunc)
+        tsdf_sum[active[fuse]] += np.clip(sdf[fuse] / trunc, -1.0, 1.0)
+        weight[active[fuse]] += 1.0
+        active = active[~(free & (sdf > trunc))]
+    occ = np.zeros(n, bool)
+    occ[cand[~carved]] = True
+    tsdf = np.ones(n, np.float32)
+    observed = np.zeros(n, bool)
+    seen = weight > 0
+    tsdf[cand[seen]] = (tsdf_sum[seen] / weight[seen]).astype(np.float32)
+    observed[cand[seen]] = True
+    if not occ.any():
+        raise ReconstructionError(
+            f"every voxel of the object seen at frame {anchor} was carved as free space: its depth disagrees "
+            "with the other views (a moving object needs poses_world)"
+        )
+    return occ, tsdf, observed
+
+
+# --------------------------------------------------------------------------- completion
+
+
+def _half_turn(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Rotate points by 180 degrees about the line through ``axis_point`` along ``up``."""
+    rel = points - axis_point
+    along = (rel @ up)[:, None] * up
+    return axis_point + 2 * along - rel
+
+
+def _complete_by_symmetry(grid: _Grid, occ: np.ndarray, observed: np.ndarray, surface_pts: np.ndarray,
+                          up: np.ndarray) -> np.ndarray:
+    """``H ∩ rot180(H)`` plus the observed band, about the best vertical axis (see module docstring).
+
+    The axis must map the observed surface into ``H`` (few "violations"); among the axes that do,
+    the one leaving the least volume wins: a wrong axis either maps seen surface into carved
+    space, or leaves more of the shadow wedge.
+    """
+    from scipy import ndimage
+
+    occ3 = occ.reshape(grid.shape)
+    # tolerate one voxel of discretisation when testing reflected surface points
+    tolerant = ndimage.binary_dilation(occ3, iterations=1).ravel()
+    h_idx = np.flatnonzero(occ)
+    h_pts = grid.centers(h_idx)
+    rng = np.random.default_rng(0)
+    probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
+    probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
+
+    def scores(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Violation and kept fractions (C,) for candidate axis points (C, 3), in one batch."""
+        out = []
+        for probe, table in ((probe_s, tolerant), (probe_h, occ)):
+            rel = probe[None] - axes[:, None]  # (C, P, 3)
+            turned = axes[:, None] + 2 * (rel @ up)[..., None] * up - rel
+            flat, inside = grid.lookup(turned.reshape(-1, 3))
+            out.append((inside & table[flat]).reshape(len(axes), -1).mean(axis=1))
+        return 1.0 - out[0], out[1]
+
+    # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    span = 0.5 * float(np.ptp(h_pts @ np.stack([a, b], axis=1), axis=0).max())
+    best = probe_s.mean(axis=0)
+    floor = None
+    for step, count in ((max(span / 5, grid.voxel), 5), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
+        offsets = step * np.arange(-count, count + 1)
+        da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
+        axes = best + da[:, None] * a + db[:, None] * b
+        violation, kept = scores(axes)
+        floor = violation.min() if floor is None else min(floor, violation.min())
+        admissible = violation <= floor + 0.02
+        best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
+    flat, inside = grid.lookup(_half_turn(h_pts, best, up))
+    mirrored = np.zeros_like(occ)
+    mirrored[h_idx[inside & occ[flat]]] = True
+    band = ndimage.binary_dilation(observed.reshape(grid.shape), iterations=1).ravel()
+    return occ & (mirrored | band)
+
+
+# --------------------------------------------------------------------------- surface
+
+
+def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, config: MeshConfig):
+    """Marching cubes on the completed field -> watertight, smoothed, decimated (V, 3), (F, 3)."""
+    from scipy import ndimage
+
+    occ3 = occ.reshape(grid.shape)
+    labels, count = ndimage.label(occ3)
+    if count > 1:  # keep the largest connected solid
+        sizes = np.bincount(labels.ravel())[1:]
+        occ3 = labels == (1 + int(np.argmax(sizes)))
+    # signed distance of the occupancy (voxels, negative inside), sharpened by the fused TSDF
+    # where the surface was seen and agrees with the occupancy to within two voxels
+    sdf = np.where(occ3, 0.5 - ndimage.distance_transform_edt(occ3), ndimage.distance_transform_edt(~occ3) - 0.5)
+    t_vox = tsdf.reshape(grid.shape) * config.trunc_voxels
+    use = observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0) & (np.abs(t_vox - sdf) <= 2.0)
+    field = np.where(use, t_vox, sdf)
+    field = np.pad(field, 1, constant_values=10.0)  # closed surface: the border is outside
+    verts, faces = _marching_cubes(field, grid.origin - grid.voxel, grid.voxel)
+    return _clean(verts, faces, config)
+
+
+def _marching_cubes(field: np.ndarray, origin: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero level set of ``field`` (X, Y, Z) sampled at ``origin + ijk * voxel``, outward faces."""
+    pv = require("pyvista", "marching cubes in the mesh stage")
+    image = pv.ImageData(dimensions=field.shape, spacing=(voxel,) * 3, origin=tuple(origin))
+    image.point_data["f"] = field.ravel(order="F")  # VTK wants x fastest
+    surf = image.contour([0.0], scalars="f", method="flying_edges").triangulate().clean()
+    if surf.n_cells == 0:
+        raise ReconstructionError("marching cubes found no surface: the object's occupancy is empty")
+    faces = np.asarray(surf.faces).reshape(-1, 4)[:, 1:]
+    return np.asarray(surf.points, np.float64), faces.astype(np.int64)
+
+
+def _clean(verts: np.ndarray, faces: np.ndarray, config: MeshConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Largest component, outward orientation, Taubin smoothing, decimation; always watertight."""
+    import trimesh
+
+    tm = trimesh.Trimesh(verts, faces, process=True)
+    parts = tm.split(only_watertight=False)
+    if len(parts) > 1:
+        tm = max(parts, key=lambda p: len(p.faces))
+    if tm.volume < 0:
+        tm.invert()
+    if not edges_watertight(np.asarray(tm.faces)):
+        raise ReconstructionError("marching cubes gave an open surface; please report this input")
+    trimesh.smoothing.filter_taubin(tm, lamb=0.5, nu=-0.53, iterations=config.smooth_iterations)
+    if len(tm.vertices) > config.max_vertices:
+        tm = _decimate(tm, config.max_vertices)
+    return np.asarray(tm.vertices), np.asarray(tm.faces, np.int64)
+
+
+def _decimate(tm, max_vertices: int):
+    """Quadric decimation to the vertex budget, accepted only when it stays a closed manifold."""
+    o3d = require("open3d", "mesh decimation")
+    manifold3d = require("manifold3d", "manifold check")
+    import trimesh
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(tm.vertices), o3d.utility.Vector3iVector(tm.faces))
+    target = 2 * max_vertices - 4  # closed genus-0 surface: F = 2V - 4
+    for tries in range(3):
+        small = mesh.simplify_quadric_decimation(target_number_of_triangles=target)
+        small.remove_degenerate_triangles()
+        small.remove_unreferenced_vertices()
+        v, f = np.asarray(small.vertices), np.asarray(small.triangles, np.int64)
+        if len(f) and edges_watertight(f):
+            check = manifold3d.Manifold(manifold3d.Mesh(v.astype(np.float32), f.astype(np.uint32)))
+            if check.status() == manifold3d.Error.NoError:
+                return trimesh.Trimesh(v, f, process=False)
+        target = int(target * 1.4)
+        log.debug("decimation to %d faces broke the manifold (try %d); retrying with more", target, tries)
+    log.info("decimation kept breaking the manifold; keeping %d vertices", len(tm.vertices))
+    return tm
+
+
+# --------------------------------------------------------------------------- appearance
+
+
+def _vertex_colors(verts: np.ndarray, seq, camera, masks, views: list[int], ref_to_cam, voxel: float) -> np.ndarray:
+    """(V, 4) uint8: mean colour over the views that see each vertex; unseen vertices copy the nearest seen one."""
+    from scipy.spatial import cKDTree
+
+    total = np.zeros((len(verts), 3))
+    count = np.zeros(len(verts))
+    for t in views:
+        frame = seq[t]
+        rows, cols, z = project(transform(verts, ref_to_cam[t]), camera.K[t])
+        vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+        idx = np.flatnonzero(vis)
+        d = frame.depth[rows[idx], cols[idx]]
+        ok = masks[t][rows[idx], cols[idx]] & (np.abs(d - z[idx]) < 2 * voxel)
+        idx = idx[ok]
+        total[idx] += frame.color[rows[idx], cols[idx]]
+        count[idx] += 1
+    seen = count > 0
+    rgb = np.zeros((len(verts), 3))
+    if seen.any():
+        rgb[seen] = total[seen] / count[seen, None]
+        if not seen.all():
+            _, nearest = cKDTree(verts[seen]).query(verts[~seen])
+            rgb[~seen] = rgb[seen][nearest]
+    else:
+        rgb[:] = seq[views[0]].color[masks[views[0]]].mean(axis=0)
+    return np.concatenate([np.clip(np.rint(rgb), 0, 255), np.full((len(verts), 1), 255)], axis=1).astype(np.uint8)

@@ -1,0 +1,297 @@
+"""Known-answer tests of ovow.bench metrics: identical scenes, a 5 cm shift, a 1.3x scale,
+a missing object, a global rigid transform, rotation and deformation errors, PL."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from ovow.bench.boxes import aabb_as_box, aabb_union_iou, box_union_iou, gravity_frame
+from ovow.bench.metrics import BenchError, MetricsConfig, eval_frames, evaluate, in_camera0
+from ovow.bench.shapes import Solid, solid_iou, symmetry_axis
+from ovow.scene import Camera, Ground, Instance, Mesh, Scene, make_pose
+from ovow.synth.toy import look_at, toy_scene
+
+T_FRAMES = 5
+COLOUR = np.array([200, 100, 50, 255], np.uint8)
+
+
+def _box_mesh(extents, colour=COLOUR) -> Mesh:
+    import trimesh
+
+    box = trimesh.creation.box(extents)
+    return Mesh(box.vertices, box.faces, vertex_colors=np.tile(colour, (len(box.vertices), 1)))
+
+
+def _camera(n_frames: int, size: int = 96) -> Camera:
+    K = np.array([[size * 1.2, 0, (size - 1) / 2], [0, size * 1.2, (size - 1) / 2], [0, 0, 1.0]])
+    # looking along +Y: the gravity frame's axes are the world's, so boxes stay axis-aligned
+    return Camera.static(K, n_frames, size, size, world_to_camera=look_at([0.0, -0.8, 0.6], [0.0, 0.0, 0.05]))
+
+
+def box_scene(n_objects: int = 3, *, moving: bool = True, n_frames: int = T_FRAMES) -> Scene:
+    """Cubes of 10 cm on z = 0, 25 cm apart along X; with ``moving`` the first slides along +Y."""
+    instances = []
+    for i in range(n_objects):
+        poses = np.repeat(make_pose(t=[0.25 * (i - 1), 0.0, 0.05])[None], n_frames, axis=0)
+        motion = "static"
+        if moving and i == 0:
+            motion = "rigid"
+            poses[:, 1, 3] = np.linspace(0.0, 0.1, n_frames)
+        instances.append(Instance(f"cube_{i}", motion, _box_mesh([0.1, 0.1, 0.1]), poses))
+    return Scene(tuple(instances), _camera(n_frames))
+
+
+def moved(scene: Scene, T: np.ndarray) -> Scene:
+    """The scene with its whole world moved by T (objects, camera and ground): nothing physical changes."""
+    instances = [dataclasses.replace(inst, poses=T @ inst.poses) for inst in scene.instances]
+    camera = dataclasses.replace(scene.camera, world_to_camera=scene.camera.world_to_camera @ np.linalg.inv(T))
+    normal = T[:3, :3] @ scene.ground.normal
+    ground = Ground(normal, scene.ground.offset - normal @ T[:3, 3])
+    return dataclasses.replace(scene, instances=tuple(instances), camera=camera, ground=ground)
+
+
+def scaled(scene: Scene, s: float) -> Scene:
+    return scene.with_instances(
+        [dataclasses.replace(inst, mesh=inst.mesh.with_vertices(inst.mesh.vertices * s)) for inst in scene.instances]
+    )
+
+
+def shifted(scene: Scene, offset) -> Scene:
+    return scene.with_instances(
+        [dataclasses.replace(inst, poses=make_pose(t=offset) @ inst.poses) for inst in scene.instances]
+    )
+
+
+# --------------------------------------------------------------------------- known answers
+
+
+def test_identical_scenes_score_perfectly():
+    scene = toy_scene(n_frames=6, motion="rigid", n_objects=4, seed=3)
+    m = evaluate(scene, scene)
+    for key in ("scene_iou_aabb", "scene_iou_obb", "object_iou", "fscore_1cm", "fscore_2cm", "fscore_5cm", "motion_acc"):
+        assert m[key] == pytest.approx(1.0, abs=1e-12), key
+    assert m["chamfer_l2"] == 0.0 and m["trans_err_cm"] == 0.0 and m["count_err"] == 0.0
+    assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-4)
+    assert m["pl"] == pytest.approx(0.0, abs=1e-9)
+    assert math.isnan(m["vertex_err_cm"])  # no deformable object: does not apply
+
+
+def test_shift_of_5cm():
+    gt = box_scene(2)
+    m = evaluate(gt, shifted(gt, [0.05, 0.0, 0.0]))
+    # two 10 cm cubes each overlapping its copy over 5 of 10 cm: IoU = 5 / 15
+    assert m["scene_iou_aabb"] == pytest.approx(1 / 3, abs=1e-9)
+    assert m["scene_iou_obb"] == pytest.approx(1 / 3, abs=0.007)
+    assert m["object_iou"] == pytest.approx(1 / 3, abs=0.01)
+    assert m["trans_err_cm"] == pytest.approx(5.0, abs=0.05)
+    assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-4)
+    assert m["fscore_5cm"] > 0.99 > 0.5 > m["fscore_1cm"]
+    assert m["chamfer_l2"] > 1.0  # cm^2: most points are 1-5 cm from the other surface
+
+
+def test_scale_of_1_3():
+    gt = box_scene(3)
+    m = evaluate(gt, scaled(gt, 1.3))
+    # each true cube sits inside its 1.3x prediction: IoU = 1 / 1.3^3
+    assert m["scene_iou_aabb"] == pytest.approx(1 / 1.3**3, abs=1e-9)
+    assert m["scene_iou_obb"] == pytest.approx(1 / 1.3**3, abs=0.007)
+    assert m["object_iou"] == pytest.approx(1 / 1.3**3, abs=0.01)
+    assert m["trans_err_cm"] == pytest.approx(0.0, abs=0.05)  # same centres
+
+
+def test_missing_object():
+    gt = box_scene(3)
+    pred = gt.with_instances(gt.instances[:2])
+    m = evaluate(gt, pred)
+    assert m["object_iou"] == pytest.approx(2 / 3, abs=1e-9)
+    assert m["scene_iou_aabb"] == pytest.approx(2 / 3, abs=1e-9)
+    assert m["count_err"] == 1.0
+    assert m["motion_acc"] == pytest.approx(2 / 3)
+    assert m["fscore_1cm"] == pytest.approx(2 / 3)
+
+
+def test_extra_object_counts_zero():
+    gt = box_scene(2)
+    extra = Instance("cube_9", "static", _box_mesh([0.1, 0.1, 0.1]),
+                     np.repeat(make_pose(t=[0.0, 0.5, 0.05])[None], T_FRAMES, axis=0))
+    m = evaluate(gt, gt.with_instances([*gt.instances, extra]))
+    assert m["object_iou"] == pytest.approx(2 / 3, abs=1e-9)
+    assert m["motion_acc"] == 1.0 and m["count_err"] == 1.0
+
+
+def test_global_rigid_transform_changes_no_score():
+    gt = toy_scene(n_frames=5, motion="rigid", n_objects=3, seed=1)
+    pred = shifted(scaled(gt, 1.1), [0.02, -0.01, 0.0])
+    rng = np.random.default_rng(7)
+    T = make_pose(Rotation.random(random_state=rng).as_matrix(), rng.normal(0, 1.0, 3))
+    base = evaluate(gt, pred)
+    # the reconstruction picks another world, and so does the ground truth: no score changes
+    for other_gt, other_pred in ((gt, moved(pred, T)), (moved(gt, T), pred), (moved(gt, T), moved(pred, T))):
+        m = evaluate(other_gt, other_pred)
+        for key, value in base.items():
+            if math.isnan(value):
+                assert math.isnan(m[key]), key
+            else:
+                assert m[key] == pytest.approx(value, rel=1e-3, abs=2e-3), key
+
+
+def test_prediction_order_does_not_matter():
+    gt = box_scene(3)
+    pred = shifted(gt, [0.02, 0.0, 0.0])
+    flipped = pred.with_instances(pred.instances[::-1])
+    a, b = evaluate(gt, pred), evaluate(gt, flipped)
+    assert a == pytest.approx(b, rel=1e-9, abs=1e-9, nan_ok=True)
+
+
+def test_rotation_error_since_frame_0():
+    gt = box_scene(1)
+    R = make_pose(Rotation.from_euler("z", 10, degrees=True).as_matrix())
+    poses = gt.instances[0].poses.copy()
+    poses[1:] = poses[1:] @ R  # turned 10 deg about its centre from frame 1 on
+    pred = gt.with_instances([dataclasses.replace(gt.instances[0], poses=poses)])
+    m = evaluate(gt, pred)
+    assert m["rot_err_deg"] == pytest.approx(10.0 * (T_FRAMES - 1) / T_FRAMES, abs=1e-6)
+    assert m["trans_err_cm"] == pytest.approx(0.0, abs=0.05)
+
+
+def test_rotationally_symmetric_objects_are_left_out_of_rotation_error():
+    import trimesh
+
+    cyl = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=32)
+    box = trimesh.creation.box([0.05, 0.1, 0.2])
+    assert symmetry_axis(cyl.vertices, cyl.faces) is not None
+    assert abs(symmetry_axis(cyl.vertices, cyl.faces) @ [0, 0, 1]) == pytest.approx(1.0, abs=1e-3)
+    assert symmetry_axis(box.vertices, box.faces) is None
+    # a spinning can: a reconstruction cannot see the spin, its rotation error is not scored
+    spin = np.stack([make_pose(Rotation.from_euler("z", 20 * t, degrees=True).as_matrix(), [0, 0, 0.05])
+                     for t in range(T_FRAMES)])
+    can = Instance("can_0", "rigid", Mesh(cyl.vertices, cyl.faces), spin)
+    gt = Scene((can,), _camera(T_FRAMES))
+    still = dataclasses.replace(can, poses=np.repeat(spin[:1], T_FRAMES, axis=0))
+    assert math.isnan(evaluate(gt, gt.with_instances([still]))["rot_err_deg"])
+    # declared not symmetric in the ground truth's metadata: scored, 20 deg per frame
+    declared = evaluate(gt.with_meta(symmetric=[]), gt.with_instances([still]))
+    assert declared["rot_err_deg"] == pytest.approx(np.mean(20.0 * np.arange(T_FRAMES)), abs=1e-6)
+
+
+def _breathing_box() -> Instance:
+    mesh = _box_mesh([0.1, 0.1, 0.1])
+    grow = 1.0 + 0.1 * np.arange(T_FRAMES) / (T_FRAMES - 1)  # up to 10 % larger along X
+    vertices = np.repeat(mesh.vertices[None], T_FRAMES, axis=0)
+    vertices[:, :, 0] *= grow[:, None]
+    return Instance("sponge_0", "deformable", mesh, np.repeat(make_pose(t=[0, 0, 0.05])[None], T_FRAMES, 0), vertices)
+
+
+def test_deformable_errors():
+    soft = _breathing_box()
+    gt = Scene((soft,), _camera(T_FRAMES))
+    m = evaluate(gt, gt)
+    assert m["vertex_err_cm"] == 0.0 and m["volume_change_err_pct"] == pytest.approx(0.0, abs=1e-9)
+    lifted = dataclasses.replace(soft, vertices=soft.vertices + [0.0, 0.0, 0.01])
+    m = evaluate(gt, gt.with_instances([lifted]))
+    assert m["vertex_err_cm"] == pytest.approx(1.0, abs=1e-9)
+    assert m["vertex_err_p90_cm"] == pytest.approx(1.0, abs=1e-9)
+    # a rigid copy of frame 0 misses the growth: volume change error = mean growth (0 .. 10 %)
+    rigid = Instance("sponge_0", "rigid", soft.mesh, soft.poses)
+    m = evaluate(gt, gt.with_instances([rigid]))
+    assert m["volume_change_err_pct"] == pytest.approx(5.0, abs=1e-6)
+    assert m["motion_acc"] == 0.0
+    assert m["vertex_err_cm"] > 0.0 and m["deform_chamfer_l2"] > 0.0
+
+
+def test_photometric_loss_known_colour_error():
+    gt = box_scene(2, moving=False)
+    black = np.array([0, 0, 0, 255], np.uint8)
+    dark = gt.with_instances(
+        [dataclasses.replace(inst, mesh=_box_mesh([0.1, 0.1, 0.1], black)) for inst in gt.instances]
+    )
+    expected = 100.0 * float(np.mean((COLOUR[:3] / 255.0) ** 2))
+    assert evaluate(gt, dark)["pl"] == pytest.approx(expected, rel=1e-6)
+
+
+class _Frame:
+    def __init__(self, color, mask):
+        self.color, self.mask = color, mask
+
+
+def test_photometric_loss_against_input_frames():
+    from ovow.bench.photometric import render
+
+    gt = box_scene(2, moving=False)
+    frames = []
+    for t in range(gt.n_frames):
+        color, ids, _ = render(gt, t)
+        frames.append(_Frame(np.round(color * 255).astype(np.uint8), ids))
+    assert evaluate(gt, gt, video=frames)["pl"] == pytest.approx(0.0, abs=1e-3)
+    # an empty reconstruction renders black over the true object masks
+    empty = evaluate(gt, gt.with_instances([]), video=frames)
+    assert empty["pl"] == pytest.approx(100.0 * float(np.mean((COLOUR[:3] / 255.0) ** 2)), rel=1e-3)
+    assert empty["object_iou"] == 0.0 and empty["scene_iou_aabb"] == 0.0 and empty["count_err"] == 2.0
+
+
+# --------------------------------------------------------------------------- parts
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_monte_carlo_box_iou_matches_the_exact_one(seed):
+    rng = np.random.default_rng(seed)
+    lo_a = rng.uniform(0, 1, (3, 3))
+    a = np.stack([lo_a, lo_a + rng.uniform(0.1, 0.5, (3, 3))], axis=1)
+    b = a + rng.normal(0, 0.1, (3, 1, 3))
+    exact = aabb_union_iou(a, b)
+    mc = box_union_iou([aabb_as_box(x) for x in a], [aabb_as_box(x) for x in b])
+    assert mc == pytest.approx(exact, abs=0.01)
+
+
+def test_box_iou_edge_cases():
+    a = np.array([[[0, 0, 0], [1, 1, 1]]], float)
+    assert aabb_union_iou(a, a + 2) == 0.0
+    assert aabb_union_iou(a, np.zeros((0, 2, 3))) == 0.0
+    assert box_union_iou([aabb_as_box(a[0])], [aabb_as_box(a[0] + 2)]) == 0.0
+    R = gravity_frame(np.array([0.0, -1.0, 0.0]))  # camera looking horizontally, -Y up
+    assert R @ [0.0, -1.0, 0.0] == pytest.approx([0, 0, 1])
+    assert R @ [0.0, 0.0, 1.0] == pytest.approx([1, 0, 0])
+
+
+def test_solid_iou_of_nested_and_disjoint_spheres():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    a = Solid.build(s.vertices, s.faces)
+    b = Solid.build(s.vertices * 1.3, s.faces)
+    eye = np.eye(4)
+    assert solid_iou(a, eye, a, eye) == 1.0
+    assert solid_iou(a, eye, b, eye) == pytest.approx(1 / 1.3**3, abs=0.01)
+    assert solid_iou(a, eye, a, make_pose(t=[0.2, 0, 0])) == 0.0
+
+
+def test_in_camera0_and_eval_frames():
+    scene = toy_scene(n_frames=4, seed=2)
+    c0 = in_camera0(scene)
+    assert c0.camera.world_to_camera[0] == pytest.approx(np.eye(4), abs=1e-12)
+    assert c0.world_vertices(0, 2) == pytest.approx(
+        scene.world_vertices(0, 2) @ scene.camera.world_to_camera[0][:3, :3].T + scene.camera.world_to_camera[0][:3, 3]
+    )
+    assert eval_frames(108, 7).tolist() == [0, 18, 36, 54, 71, 89, 107]
+    assert eval_frames(3, 7).tolist() == [0, 1, 2]
+
+
+def test_mismatched_frame_counts_are_refused():
+    with pytest.raises(BenchError, match="frames"):
+        evaluate(box_scene(2, n_frames=5), box_scene(2, n_frames=4))
+
+
+def test_config_is_honoured():
+    gt = box_scene(2)
+    pred = shifted(gt, [0.015, 0.0, 0.0])
+    loose = evaluate(gt, pred, config=MetricsConfig(fscore_thresholds=(0.02, 0.03, 0.05)))
+    strict = evaluate(gt, pred)
+    assert loose["fscore_1cm"] > strict["fscore_1cm"]  # the first threshold is now 2 cm
