@@ -65,6 +65,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--preset", default="default", choices=list(PRESETS))
     parser.add_argument("--faces", type=int, default=10000)
+    parser.add_argument("--formats", default="all", help="formats to write (default all)")
     parser.add_argument("--presets", action="store_true", help="also time each preset per object against the convex hull")
     args = parser.parse_args()
     scene = bench_scene(args.faces)
@@ -76,16 +77,22 @@ def main() -> None:
         for run in range(args.runs):
             cache = tmp / f"cache{run}"
             t0 = time.perf_counter()
-            report = export(scene, tmp / f"cold{run}", "all", collision=args.preset, cache_dir=cache)
+            report = export(scene, tmp / f"cold{run}", args.formats, collision=args.preset, cache_dir=cache)
             cold.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            warm_report = export(scene, tmp / f"warm{run}", "all", collision=args.preset, cache_dir=cache)
+            warm_report = export(scene, tmp / f"warm{run}", args.formats, collision=args.preset, cache_dir=cache)
             warm.append(time.perf_counter() - t0)
             for stage, seconds in warm_report["seconds"].items():
                 per_format.setdefault(stage, []).append(seconds)
             per_format.setdefault("collision (cold)", []).append(report["seconds"]["collision"])
         hulls = {k: (v["method"], v["n_hulls"]) for k, v in report["collision"]["objects"].items()}
+        # cold runs use separate caches: equal files mean CoACD (seeded) and the writers are deterministic
+        same = all(
+            (tmp / f"cold{run}" / "scene.xml").read_bytes() == (tmp / "cold0" / "scene.xml").read_bytes()
+            for run in range(args.runs)
+        ) if "mjcf" in report["format"] else None
     print(f"hulls: {hulls}")
+    print(f"scene.xml identical across cold runs: {same}")
     print(f"all formats, cold cache: median {statistics.median(cold):.2f} s  (runs {[round(x, 2) for x in cold]})")
     print(f"all formats, warm cache: median {statistics.median(warm):.2f} s  (runs {[round(x, 2) for x in warm]})")
     for stage, values in per_format.items():

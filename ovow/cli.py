@@ -75,25 +75,41 @@ def _parse_seeds(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"--seeds wants a:b (e.g. 0:10) or a list (1,4,7), got {text!r}") from None
 
 
-def _run_bench(args) -> int:
-    from ovow.bench.runner import BenchConfig, run_bench
+def _parse_methods(text: str) -> tuple[str, ...]:
+    from ovow.bench.methods import METHODS
 
-    config = BenchConfig(
-        suite=args.suite,
-        method=args.method,
-        n_scenes=args.scenes,
-        seeds=args.seeds,
-        data=None if args.data is None else Path(args.data),
-        out=Path(args.out),
-        masks=args.masks,
-        verify=args.verify,
-    )
-    result = run_bench(config)
-    print(result.table())
-    failed = [r for r in result.records if r.get("status") != "ok"]
-    for record in failed:
-        print(f"failed: {record['scene']} ({record.get('stage')}): {record.get('error')}")
-    print(f"results: {result.folder / 'results.json'}, {result.folder / 'scenes.csv'}, {result.folder / 'summary.csv'}")
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in METHODS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown or [text]}; choose from {', '.join(METHODS)}")
+    return names
+
+
+def _run_bench(args) -> int:
+    from ovow.bench.runner import BenchConfig, format_comparison, run_bench
+
+    results = []
+    for method in args.method:
+        config = BenchConfig(
+            suite=args.suite,
+            method=method,
+            n_scenes=args.scenes,
+            seeds=args.seeds,
+            data=None if args.data is None else Path(args.data),
+            out=Path(args.out),
+            masks=args.masks,
+            verify=args.verify,
+        )
+        result = run_bench(config)
+        results.append(result)
+        print(result.table())
+        for record in result.records:
+            if record.get("status") != "ok":
+                print(f"failed: {record['scene']} ({record.get('stage')}): {record.get('error')}")
+        print(f"results: {result.folder / 'results.json'}, {result.folder / 'scenes.csv'}, "
+              f"{result.folder / 'summary.csv'}\n")
+    if len(results) > 1:
+        print(format_comparison(results))
     return 0
 
 
@@ -104,8 +120,9 @@ def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="score a method against ground truth over a suite of scenes (paper Tab. 1/2)")
     p.add_argument("--suite", choices=list(SUITES), default="quick",
                    help="quick: 10 small scenes; 3d: 120 static; 4d: 120 rigid (paper); deformable (default: quick)")
-    p.add_argument("--method", choices=list(METHODS), default="ovow",
-                   help="ovow: the pipeline; gt-noise: noisy ground truth; hull-baseline: the trivial floor")
+    p.add_argument("--method", type=_parse_methods, default=("ovow",), metavar="|".join(METHODS),
+                   help="ovow: the pipeline; gt-noise: noisy ground truth; hull-baseline: the trivial floor; "
+                   "several, comma-separated, are run one after the other and compared (e.g. ovow,hull-baseline)")
     p.add_argument("--scenes", type=int, metavar="N", help="score the first N scenes of the suite (or of --data)")
     p.add_argument("--seeds", type=_parse_seeds, metavar="A:B", help="scene seeds A..B-1 (or a list 1,4,7)")
     p.add_argument("--data", metavar="DIR", help="a folder of sequences, each with a gt/ bundle, instead of a suite")
@@ -206,13 +223,227 @@ def _add_preview(sub) -> None:
     p.add_argument("scene", help="scene bundle folder")
     p.add_argument("-o", "--output", help="out.png (contact sheet) or out.mp4 (default SCENE/preview.png)")
     p.add_argument("--input", help="the input sequence the scene came from (its frames go on the left)")
-    p.add_argument("--frames", help="a:b:step, the same selection as for recon")
     p.add_argument("-n", type=int, default=4, help="frames on a PNG contact sheet (default 4)")
     _add_input_options(p)
     p.set_defaults(func=_run_preview)
 
 
-_COMMANDS = [_add_inspect, _add_preview, _add_bench, _add_export]
+# --------------------------------------------------------------------------- synth
+
+
+def _run_synth(args) -> int:
+    import json
+
+    from ovow.synth import SynthConfig, generate
+    from ovow.synth.config import parse_range
+
+    config = SynthConfig(
+        seed=args.seed, motion=args.motion, n_frames=args.frames, size=args.size, n_objects=parse_range(args.objects),
+        layout=args.layout, assets=args.assets, camera=args.camera, fov=args.fov, distance=args.distance,
+        elevation=args.elevation, deformable=args.deformable, shadows=args.shadows, multisample=args.multisample,
+    )
+    out = generate(args.output, config)
+    meta = json.loads((out / "meta.json").read_text())
+    labels = ", ".join(f"{k}={v}" for k, v in meta["instances"].items())
+    print(f"wrote {config.n_frames} frames ({config.size}x{config.size}) to {out}; ground truth in {out / 'gt'}")
+    print(f"mask ids: {labels}")
+    return 0
+
+
+def _add_synth(sub) -> None:
+    from ovow.synth.config import CAMERAS, DEFORMABLES, LAYOUTS, MOTIONS
+
+    p = sub.add_parser("synth", help="render a synthetic RGB-D video with exact ground truth (DIR/gt)")
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder (must not exist or be empty)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same files (default 0)")
+    p.add_argument("--motion", choices=MOTIONS, default="static", help="static | rigid movers | a deformable flex")
+    p.add_argument("--frames", type=int, default=108, help="frames to record (default 108)")
+    p.add_argument("--size", type=int, default=512, help="image width and height in pixels (default 512)")
+    p.add_argument("--objects", default="3-5", metavar="N|A-B", help="objects per scene, a number or a range (default 3-5)")
+    p.add_argument("--layout", choices=LAYOUTS, default="spread", help="how objects are arranged (default spread)")
+    p.add_argument("--assets", metavar="DIR", help="folder of watertight meshes to use instead of the built-in shapes")
+    p.add_argument("--camera", choices=CAMERAS, default="static", help="static, or orbiting on an arc (default static)")
+    p.add_argument("--fov", type=float, default=45.0, help="vertical field of view in degrees (default 45)")
+    p.add_argument("--distance", type=float, help="camera distance in metres (default: frame the whole scene)")
+    p.add_argument("--elevation", type=float, default=35.0, help="camera elevation in degrees (default 35)")
+    p.add_argument("--deformable", choices=DEFORMABLES, help="soft object for --motion deformable (default: drawn)")
+    p.add_argument("--shadows", action="store_true", help="render shadows (slower)")
+    p.add_argument("--multisample", action="store_true", help="anti-alias RGB (slower)")
+    p.set_defaults(func=_run_synth)
+
+
+# --------------------------------------------------------------------------- recon, backends
+
+
+def _timing_table(timings: dict, n_frames: int) -> str:
+    """Per-stage seconds as an aligned table, with the share of the total and seconds per frame."""
+    total = timings.get("total") or sum(timings.values()) or 1.0
+    rows = [(k, v) for k, v in timings.items() if k != "total"]
+    lines = [f"  {'stage':<10} {'seconds':>8} {'share':>6}"]
+    lines += [f"  {k:<10} {v:8.2f} {100 * v / total:5.1f}%" for k, v in rows]
+    lines.append(f"  {'total':<10} {total:8.2f}   ({total / max(n_frames, 1):.3f} s/frame, {n_frames} frames)")
+    return "\n".join(lines)
+
+
+def _run_recon(args) -> int:
+    from ovow.recon.backends import parse_backend_options
+    from ovow.recon.pipeline import reconstruct
+
+    scene = reconstruct(
+        args.input,
+        intrinsics=args.intrinsics,
+        depth_scale=args.depth_scale,
+        masks=args.masks,
+        frames=args.frames,
+        backends=parse_backend_options(args.backend),
+        assemble=not args.no_assemble,
+        cache=not args.no_cache,
+    )
+    scene.save(args.output)
+    recon = scene.meta["recon"]
+    cam = recon["camera"]
+    print(f"{len(scene.instances)} object(s), {scene.n_frames} frame(s), camera "
+          f"{'static' if cam['static'] else 'moving (%d keyframes)' % len(cam['keyframes'])}"
+          f"{', from cache' if recon.get('cache') == 'hit' else ''}")
+    for inst in scene.instances:
+        print(f"  {inst.label:<24} {str(inst.motion):<10} {len(inst.mesh.vertices):>6} vertices  {inst.description}")
+    for warning in recon.get("warnings", []):
+        print(f"warning: {warning}")
+    print(_timing_table(dict(recon["timings"]), scene.n_frames))
+    print(f"scene bundle: {args.output}")
+    return 0
+
+
+def _add_recon(sub) -> None:
+    p = sub.add_parser("recon", help="RGB-D video / frame -> scene bundle (camera, objects, meshes, poses, motion)")
+    p.add_argument("input", help="RGB-D folder (rgb/ depth/ cam_K.txt), TUM folder, or a single RGB-D frame folder")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE", help="scene bundle folder to write")
+    p.add_argument("--backend", action="append", metavar="STAGE=NAME",
+                   help="use another backend for a stage, e.g. segment=geometric (see `ovow backends`); repeatable")
+    p.add_argument("--no-assemble", action="store_true", help="skip physics assembly (world stays camera 0's frame)")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the recon cache ($OVOW_CACHE/recon)")
+    _add_input_options(p)
+    p.set_defaults(func=_run_recon)
+
+
+def _run_backends(args) -> int:
+    from ovow.recon.backends import list_backends
+
+    rows = list_backends()
+    for row in rows:
+        state = "installed" if row["installed"] else "not installed"
+        default = " (default)" if row["default"] else ""
+        print(f"{row['stage']:<9} {row['name']:<15} {state:<14}{default:<10} {row['summary']}")
+        if not row["installed"] and row["install"]:
+            print(f"{'':<25}install: {row['install']}")
+    return 0
+
+
+def _add_backends(sub) -> None:
+    p = sub.add_parser("backends", help="list the backends of every reconstruction stage, installed or not")
+    p.set_defaults(func=_run_backends)
+
+
+# --------------------------------------------------------------------------- assemble / verify
+
+
+def _add_config_options(p, cls) -> None:
+    """One ``--field-name`` option per field of a config dataclass; help from the field docstrings."""
+    import dataclasses
+
+    from ovow.physics.config import field_docs
+
+    docs = field_docs(cls)
+    group = p.add_argument_group(f"{cls.__name__} options (documented in ovow.physics.config)")
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f"{docs.get(f.name, '')} (default {f.default})".replace("%", "%%")
+        if isinstance(f.default, bool):
+            group.add_argument(flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None, help=help_)
+        else:
+            group.add_argument(flag, dest=f"cfg_{f.name}", type=type(f.default), default=None, metavar="X", help=help_)
+
+
+def _config_overrides(args) -> dict:
+    return {k.removeprefix("cfg_"): v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
+
+
+def _run_assemble(args) -> int:
+    from ovow import load
+    from ovow.physics.assemble import assemble, load_cloud
+
+    cloud = load_cloud(args.cloud) if args.cloud else None
+    scene = assemble(load(args.scene), cloud=cloud, **_config_overrides(args))
+    out = Path(args.output or args.scene)
+    scene.save(out)
+    info = scene.meta["assembly"]
+    ground = info["ground"]
+    print(f"ground from {ground['source']}: tilted {ground['tilt_deg']:.2f} deg, now z = 0 (+Z up)")
+    for label, rec in info["objects"].items():
+        moved = f"lifted {100 * rec['lift_m']:.2f} cm" if rec["lift_m"] > 0 else ""
+        if rec["drop_m"] > 0:
+            moved += (", " if moved else "") + f"dropped {100 * rec['drop_m']:.2f} cm"
+        print(f"  {label}: on {rec['support']}{', ' + moved if moved else ', unchanged'}")
+    print(f"scene: {out}")
+    return 0
+
+
+def _add_assemble(sub) -> None:
+    from ovow.physics.config import AssemblyConfig
+
+    p = sub.add_parser("assemble", help="physics-grounded assembly: ground plane z = 0, contact, stacking (stage 4)")
+    p.add_argument("scene", help="scene bundle folder")
+    p.add_argument("-o", "--output", metavar="SCENE2", help="output bundle (default: replace SCENE)")
+    p.add_argument("--cloud", metavar="FILE", help="scene point cloud with the ground (.npy (N, 3), .ply, .pcd, .xyz)")
+    _add_config_options(p, AssemblyConfig)
+    p.set_defaults(func=_run_assemble)
+
+
+def _run_verify(args) -> int:
+    from ovow import load
+    from ovow.io.atomic import atomic_file
+    from ovow.physics.verify import verify
+
+    cache = False if args.no_cache else (Path(args.cache) if args.cache else None)
+    report = verify(
+        load(args.scene),
+        frame=args.frame,
+        seconds=args.seconds,
+        fix_static=args.fix_static,
+        collision=args.collision,
+        cache_dir=cache,
+        video=args.video,
+        **_config_overrides(args),
+    )
+    print(report.table())
+    if args.json:
+        with atomic_file(args.json) as tmp:
+            tmp.write_text(report.to_json())
+        print(f"report: {args.json}")
+    if args.video:
+        print(f"video: {args.video}")
+    return 0  # an unstable scene is a result, not an error
+
+
+def _add_verify(sub) -> None:
+    from ovow.export.collision import PRESETS
+    from ovow.physics.config import VerifyConfig
+
+    p = sub.add_parser("verify", help="step the scene in MuJoCo and report stability and validity")
+    p.add_argument("scene", help="scene bundle folder")
+    p.add_argument("--json", metavar="FILE", help="also write the report as JSON (top-level key 'stable')")
+    p.add_argument("--frame", type=int, default=0, metavar="T", help="video frame to start from, at rest (default 0)")
+    p.add_argument("--seconds", type=float, default=2.0, metavar="S", help="simulated time (default 2)")
+    p.add_argument("--fix-static", action="store_true", help="weld static objects (for comparison; default: all free)")
+    p.add_argument("--collision", choices=list(PRESETS), default="default", help="collision hull preset (as for export)")
+    p.add_argument("--video", metavar="OUT", help="render the run offscreen: OUT.mp4, or a folder for PNG frames")
+    p.add_argument("--cache", metavar="DIR", help="hull cache folder (default $OVOW_CACHE/hulls or ~/.cache/ovow/hulls)")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the hull cache")
+    _add_config_options(p, VerifyConfig)
+    p.set_defaults(func=_run_verify)
+
+
+_COMMANDS = [_add_inspect, _add_preview, _add_bench, _add_export, _add_synth, _add_recon, _add_backends, _add_assemble, _add_verify]
 
 
 # --------------------------------------------------------------------------- entry point

@@ -291,7 +291,9 @@ def test_mismatched_frame_counts_are_refused():
 
 def test_config_is_honoured():
     gt = box_scene(2)
-    pred = shifted(gt, [0.015, 0.0, 0.0])
-    loose = evaluate(gt, pred, config=MetricsConfig(fscore_thresholds=(0.02, 0.03, 0.05)))
-    strict = evaluate(gt, pred)
-    assert loose["fscore_1cm"] > strict["fscore_1cm"]  # the first threshold is now 2 cm
+    far = shifted(gt, [0.5, 0.5, 0.0])  # no overlap: matched only within match_radius of the centroids
+    assert evaluate(gt, far)["object_iou"] == 0.0 and math.isnan(evaluate(gt, far)["chamfer_l2"])
+    loose = evaluate(gt, far, config=MetricsConfig(match_radius=1.0))
+    assert loose["chamfer_l2"] > 100.0 and loose["motion_acc"] == 1.0
+    with pytest.raises(BenchError, match="no objects"):
+        evaluate(gt.with_instances([]), gt)

@@ -64,6 +64,14 @@ def _export(scene, tmp_path, name="out", **kwargs):
 
 def test_rigid_scene_round_trip(tmp_path):
     scene = toy_scene(n_frames=7, motion="rigid", n_objects=3, seed=1)
+    # a rotated, off-centre box: centre of mass away from the origin, full inertia tensor
+    R = Gf.Matrix3d(Gf.Rotation(Gf.Vec3d(1, 2, 3), 50.0)).GetTranspose()
+    box = trimesh.creation.box([0.12, 0.06, 0.03], transform=make_pose(np.array(R), [0.03, -0.02, 0.01]))
+    colours = np.tile([10, 200, 90, 255], (len(box.vertices), 1))
+    wedge = Instance(
+        "wedge_3", "static", Mesh(box.vertices, box.faces, vertex_colors=colours), scene.instances[1].poses
+    )
+    scene = scene.with_instances([*scene.instances, wedge])
     path, stage = _export(scene, tmp_path)
     assert path.name == "scene.usd" and path.parent.name == "out"
     assert _validate(stage) == []
@@ -242,3 +250,16 @@ def test_multiple_hulls_each_a_collider(tmp_path):
     for k, hull_path in enumerate(sorted(body.collisions)):
         points = np.array(UsdGeom.Mesh(stage.GetPrimAtPath(hull_path)).GetPointsAttr().Get())
         np.testing.assert_allclose(points, halves[k][0], atol=1e-7)
+
+
+def test_principal_axes_rebuild_the_tensor():
+    from ovow.export.usd import principal_axes
+
+    rng = np.random.default_rng(11)
+    tensors = [np.diag([3.0, 1.0, 2.0])] + [(lambda a: a @ a.T)(rng.normal(size=(3, 3))) for _ in range(20)]
+    for inertia in tensors:
+        moments, R = principal_axes(inertia)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R @ np.diag(moments) @ R.T, inertia, atol=1e-12)
+    # an already diagonal tensor keeps the object axes
+    np.testing.assert_array_equal(principal_axes(tensors[0])[1], np.eye(3))

@@ -8,7 +8,8 @@ Both scenes are first mapped into the camera frame of frame 0 (see
 - **AABB** boxes are axis-aligned in a *gravity frame*: camera-0 coordinates rotated so
   that +Z is the ground-truth ground normal (:func:`gravity_frame`). The IoU of two unions
   of axis-aligned boxes is computed **exactly** (:func:`aabb_union_iou`).
-- **OBB** boxes are the minimum-volume oriented boxes of each object's mesh. Their union
+- **OBB** boxes are the minimum-volume oriented boxes of each object's mesh
+  (:func:`oriented_box`: exact up to 64 hull vertices, a seeded subset beyond). Their union
   IoU is estimated by Monte-Carlo sampling (:func:`box_union_iou`), see there for the
   error bound.
 """
@@ -87,13 +88,27 @@ def aabb_as_box(aabb: np.ndarray) -> Box:
     return 0.5 * (aabb[0] + aabb[1]), np.eye(3), 0.5 * (aabb[1] - aabb[0])
 
 
-def oriented_box(points: np.ndarray) -> Box:
-    """Minimum-volume oriented box of points (N, 3) (trimesh's exact hull-based search)."""
-    import trimesh
+def oriented_box(points: np.ndarray, *, max_points: int = 64, seed: int = 0) -> Box:
+    """Minimum-volume oriented box of points (N, 3).
 
-    to_origin, extents = trimesh.bounds.oriented_bounds(np.asarray(points, np.float64))
-    box_to_frame = np.linalg.inv(to_origin)
-    return box_to_frame[:3, 3].copy(), box_to_frame[:3, :3].copy(), 0.5 * np.asarray(extents, np.float64)
+    The orientation comes from trimesh's exact hull-based search on at most
+    ``max_points`` hull vertices (a seeded subset when the hull has more: the search
+    costs about a second for a 600-vertex hull); the centre and extents are then fitted
+    to *all* points in that orientation, so the box always contains them. Exact for
+    hulls of up to ``max_points`` vertices (boxes, most household shapes).
+    """
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    points = np.asarray(points, np.float64)
+    hull = points[ConvexHull(points).vertices]
+    if len(hull) > max_points:
+        hull = hull[np.random.default_rng(seed).choice(len(hull), max_points, replace=False)]
+    to_origin, _ = trimesh.bounds.oriented_bounds(hull)
+    axes = np.linalg.inv(to_origin)[:3, :3]
+    local = points @ axes
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    return axes @ (0.5 * (lo + hi)), axes, 0.5 * (hi - lo)
 
 
 def transform_box(box: Box, T: np.ndarray) -> Box:
@@ -111,7 +126,7 @@ def _contains(boxes: list[Box], points: np.ndarray) -> np.ndarray:
     return out
 
 
-def box_union_iou(boxes_a: list[Box], boxes_b: list[Box], *, n_samples: int = 100_000, seed: int = 0) -> float:
+def box_union_iou(boxes_a: list[Box], boxes_b: list[Box], *, n_samples: int = 50_000, seed: int = 0) -> float:
     """Volumetric IoU of two unions of oriented boxes, by Monte-Carlo sampling.
 
     Samples are drawn from the boxes of both sides (box k with probability proportional to
@@ -122,8 +137,8 @@ def box_union_iou(boxes_a: list[Box], boxes_b: list[Box], *, n_samples: int = 10
     Error bound: the estimate is a ratio of weighted binomial counts whose standard error
     is at most ``0.5 * sqrt(c_max / n_samples)`` (``c_max``: the largest number of boxes
     overlapping at one point, 2 when only each prediction overlaps its ground truth):
-    with the default 100 000 samples, 0.0022 for ``c_max = 2``, and a 3-sigma bound of
-    0.007. Identical unions give exactly 1.0 and disjoint ones exactly 0.0. Deterministic
+    with the default 50 000 samples, 0.0032 for ``c_max = 2``, and a 3-sigma bound of
+    0.01. Identical unions give exactly 1.0 and disjoint ones exactly 0.0. Deterministic
     for a fixed ``seed``.
     """
     if not boxes_a or not boxes_b:

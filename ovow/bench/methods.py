@@ -236,7 +236,8 @@ def _run_ovow(seq_dir: Path, gt: Scene, *, seed: int, masks: str) -> Scene:
     import ovow
 
     source = seq_dir if masks == "gt" else without_masks(ovow.open_sequence(seq_dir))
-    return ovow.reconstruct(source)
+    # no result cache: the runtime column must measure the reconstruction, not a cache hit
+    return ovow.reconstruct(source, cache=False)
 
 
 def _run_gt_noise(seq_dir: Path, gt: Scene, *, seed: int, masks: str) -> Scene:

@@ -10,7 +10,9 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
 - ``scene_iou_aabb`` / ``scene_iou_obb``: volumetric IoU of the union of predicted boxes
   vs the union of ground-truth boxes (paper: "Scene-IoU"), mean over the evaluation
   frames. AABBs are gravity aligned: axis-aligned in camera-0 coordinates rotated so +Z
-  is the *ground-truth* ground normal, for both scenes. OBBs are minimum-volume boxes.
+  is the *ground-truth* ground normal, for both scenes. OBBs are minimum-volume boxes
+  (:func:`ovow.bench.boxes.oriented_box`). AABB IoU is exact, OBB IoU Monte-Carlo
+  (standard error <= 0.0032 at the default 50 000 samples).
 - ``object_iou``: per-object volumetric mesh IoU after Hungarian matching (paper:
   "Object-IoU"), mean over the evaluation frames, summed over matched pairs and divided
   by ``max(n_gt, n_pred)``: every unmatched object, on either side, counts 0.
@@ -79,6 +81,8 @@ METRICS: dict[str, tuple[str, bool, str]] = {
 }
 
 CM2 = 1e4  # m^2 -> cm^2
+#: F-score distance thresholds tau (m) of the keys fscore_1cm, fscore_2cm, fscore_5cm (issue 3)
+FSCORE_THRESHOLDS = {"fscore_1cm": 0.01, "fscore_2cm": 0.02, "fscore_5cm": 0.05}
 
 
 class BenchError(OvowError):
@@ -92,14 +96,12 @@ class MetricsConfig:
     #: frames scored by the IoU, Chamfer and PL metrics, uniformly spread over the video
     #: (paper sec. 4.1: the single-image baselines are scored on 7 uniformly sampled frames)
     n_eval_frames: int = 7
-    #: Monte-Carlo samples of the OBB Scene-IoU (standard error <= 0.5 sqrt(2 / n), see boxes.py)
-    obb_samples: int = 100_000
+    #: Monte-Carlo samples of the OBB Scene-IoU (standard error <= 0.5 sqrt(2 / n) = 0.0032, see boxes.py)
+    obb_samples: int = 50_000
     #: inside-lattice points per object for the Object-IoU (error below 0.01, see shapes.py)
     iou_lattice: int = 4000
     #: surface samples per object for Chamfer-L2 / F-score
-    surface_samples: int = 3000
-    #: F-score distance thresholds tau (m): 1, 2 and 5 cm
-    fscore_thresholds: tuple[float, float, float] = (0.01, 0.02, 0.05)
+    surface_samples: int = 2000
     #: a matched pair with zero IoU still counts as matched when its centroids are this close (m)
     match_radius: float = 0.10
     #: rotational-symmetry test tolerance, fraction of the object's bounding-box diagonal
@@ -108,6 +110,8 @@ class MetricsConfig:
     pl_max_side: int = 256
     #: surface samples per deformable object and frame for the per-frame Chamfer
     deform_samples: int = 1500
+    #: per-frame deformable metrics on at most this many frames, uniformly spread (speed)
+    deform_max_frames: int = 27
     #: seed of every sampled quantity (metrics are deterministic)
     seed: int = 0
 
@@ -270,6 +274,8 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
     dict key -> float, NaN where a metric does not apply
     """
     config = config or MetricsConfig()
+    if not gt.instances:
+        raise BenchError("the ground truth has no objects, so there is nothing to score against; check its gt/ bundle")
     if gt.n_frames != pred.n_frames:
         raise BenchError(
             f"the prediction has {pred.n_frames} frames and the ground truth {gt.n_frames}; "
@@ -280,7 +286,7 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
     gts = [_Object(inst, config) for inst in gt_c.instances]
     preds = [_Object(inst, config) for inst in pred_c.instances]
     n_gt, n_pred = len(gts), len(preds)
-    n_max = max(n_gt, n_pred, 1)
+    n_max = max(n_gt, n_pred)
     out: dict[str, float] = {key: float("nan") for key in METRICS}
 
     # Scene-IoU, gravity-aligned AABB and OBB, per evaluation frame
@@ -301,24 +307,22 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
     pairs = match(iou, dist, config.match_radius)
     out["object_iou"] = float(sum(iou[i, j] for i, j in pairs) / n_max)
     out["count_err"] = float(abs(n_pred - n_gt))
-    out["motion_acc"] = float(sum(gts[i].inst.motion == preds[j].inst.motion for i, j in pairs) / max(n_gt, 1))
+    out["motion_acc"] = float(sum(gts[i].inst.motion == preds[j].inst.motion for i, j in pairs) / n_gt)
 
-    # surface accuracy of matched pairs
-    if pairs:
-        chamfers, fscores = [], np.zeros(len(config.fscore_thresholds))
-        for i, j in pairs:
-            per_frame = _per_frame(
-                frames,
-                lambda t, i=i, j=j: _state([gts[i].inst, preds[j].inst], t),
-                lambda t, i=i, j=j: chamfer_fscore(preds[j].surface(t), gts[i].surface(t), config.fscore_thresholds),
-            )
-            chamfers.append(np.mean([c for c, _ in per_frame]))
-            fscores += np.mean([f for _, f in per_frame], axis=0)
+    # surface accuracy of matched pairs; unmatched objects have F-score 0
+    thresholds = tuple(FSCORE_THRESHOLDS.values())
+    chamfers, fscores = [], np.zeros(len(thresholds))
+    for i, j in pairs:
+        per_frame = _per_frame(
+            frames,
+            lambda t, i=i, j=j: _state([gts[i].inst, preds[j].inst], t),
+            lambda t, i=i, j=j: chamfer_fscore(preds[j].surface(t), gts[i].surface(t), thresholds),
+        )
+        chamfers.append(np.mean([c for c, _ in per_frame]))
+        fscores += np.mean([f for _, f in per_frame], axis=0)
+    if chamfers:
         out["chamfer_l2"] = float(np.mean(chamfers) * CM2)
-        for key, value in zip(("fscore_1cm", "fscore_2cm", "fscore_5cm"), fscores / n_max):
-            out[key] = float(value)
-    elif n_max:
-        out.update(fscore_1cm=0.0, fscore_2cm=0.0, fscore_5cm=0.0)
+    out.update({key: float(value) for key, value in zip(FSCORE_THRESHOLDS, fscores / n_max)})
 
     out.update(_pose_errors(gt, gts, preds, pairs, config))
     out.update(_deformable_errors(gts, preds, pairs, config))
@@ -362,10 +366,11 @@ def _deformable_errors(gts, preds, pairs, config: MetricsConfig) -> dict[str, fl
     for i, j in deform:
         g, p = gts[i].inst, preds[j].inst
         T = g.n_frames
+        frames = eval_frames(T, config.deform_max_frames)
         same_topology = p.vertices is not None and p.mesh.vertices.shape == g.mesh.vertices.shape
         gs = SurfaceSamples.build(g.mesh.vertices, g.mesh.faces, n=config.deform_samples, seed=config.seed)
         ps = SurfaceSamples.build(p.mesh.vertices, p.mesh.faces, n=config.deform_samples, seed=config.seed)
-        for t in range(T):
+        for t in frames:
             vg, vp = g.world_vertices(t), p.world_vertices(t)
             if same_topology:
                 errors.append(np.linalg.norm(vp - vg, axis=1))
@@ -373,7 +378,7 @@ def _deformable_errors(gts, preds, pairs, config: MetricsConfig) -> dict[str, fl
                 errors.append(nearest_surface_distance(vp, p.mesh.faces, vg))
             chamfers.append(chamfer_fscore(ps.points(vp), gs.points(vg), ())[0])
         vol_g = _signed_volumes(np.stack([g.local_vertices(t) for t in range(T)]), g.mesh.faces)
-        vol_p = _signed_volumes(np.stack([p.local_vertices(t) for t in range(T)]), p.mesh.faces)
+        vol_p = _signed_volumes(np.stack([p.local_vertices(t) for t in range(T)]), p.mesh.faces)  # every frame: cheap
         dvol.append(np.abs((vol_p / vol_p[0] - 1.0) - (vol_g / vol_g[0] - 1.0)))
     err = np.concatenate(errors)
     return {

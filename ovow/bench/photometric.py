@@ -47,8 +47,6 @@ def render(scene: Scene, t: int, *, scale: float = 1.0) -> tuple[np.ndarray, np.
     """
     import open3d as o3d
 
-    from ovow.bench.shapes import _raycasting_scene
-
     cam = scene.camera
     width, height = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
     K = cam.K[t].copy()
@@ -63,21 +61,28 @@ def render(scene: Scene, t: int, *, scale: float = 1.0) -> tuple[np.ndarray, np.
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
         o3d.core.Tensor(K), o3d.core.Tensor(cam.world_to_camera[t]), width, height
     )
-    best = np.full((height, width), np.inf, np.float32)
+    # one ray-casting scene for all instances: each ray reports the nearest hit and its geometry
+    raycaster = o3d.t.geometry.RaycastingScene()
+    geometry = {}
     for i, inst in enumerate(scene.instances):
-        hit = _raycasting_scene(inst.world_vertices(t), inst.mesh.faces).cast_rays(rays)
-        t_hit = hit["t_hit"].numpy()
-        closer = t_hit < best
-        if not closer.any():
-            continue
-        best[closer] = t_hit[closer]
-        ids[closer] = i + 1
-        color[closer] = _surface_colors(
-            inst.mesh, hit["primitive_ids"].numpy()[closer].astype(np.int64), hit["primitive_uvs"].numpy()[closer]
+        gid = raycaster.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(inst.world_vertices(t), np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(inst.mesh.faces, np.uint32)),
         )
+        geometry[int(gid)] = i
+    hit = raycaster.cast_rays(rays)
+    t_hit = hit["t_hit"].numpy()
+    gids = hit["geometry_ids"].numpy().astype(np.int64)
+    prims = hit["primitive_ids"].numpy().astype(np.int64)
+    uvs = hit["primitive_uvs"].numpy()
+    for gid, i in geometry.items():
+        mine = np.isfinite(t_hit) & (gids == gid)
+        if mine.any():
+            ids[mine] = i + 1
+            color[mine] = _surface_colors(scene.instances[i].mesh, prims[mine], uvs[mine])
     # ray directions are not unit length: depth along the optical axis is t_hit times their camera z
     direction = rays.numpy()[:, :, 3:] @ cam.world_to_camera[t][:3, :3].T
-    depth = np.where(ids > 0, best * direction[:, :, 2], 0.0).astype(np.float32)
+    depth = np.where(ids > 0, t_hit * direction[:, :, 2], 0.0).astype(np.float32)
     return color, ids, depth
 
 

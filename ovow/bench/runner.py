@@ -2,13 +2,14 @@
 
 Output folder layout (``out`` defaults to ``./bench_out``)::
 
-    out/data/<scene>/                 generated RGB-D sequences with gt/ (shared by methods)
-    out/<method>-<hash>/scenes/<scene>.json   one result per scene (resume skips these)
-    out/<method>-<hash>/results.json  per-scene results and the aggregate table
-    out/<method>-<hash>/scenes.csv    one row per scene
-    out/<method>-<hash>/summary.csv   one row per motion kind and "all"
+    out/data/<scene>/                     generated RGB-D sequences with gt/ (shared by methods)
+    out/<run>/scenes/<scene>.json         one result per scene (resume skips these)
+    out/<run>/results.json                settings, per-scene results and the aggregate table
+    out/<run>/scenes.csv                  one row per scene
+    out/<run>/summary.csv                 one row per motion kind and "all"
 
-``<hash>`` covers the method, the masks option and the metric settings, so results of
+``<run>`` is ``<suite>-<method>-<hash>`` (``data-<folder>-...`` for ``--data``); ``<hash>``
+covers the method, the masks option, verification and the metric settings, so results of
 different settings never mix, and a rerun with the same ones only scores what is missing
 (or failed before).
 """
@@ -38,7 +39,12 @@ from ovow.scene import Motion, Scene
 
 log = logging.getLogger("ovow.bench")
 
-#: columns the runner adds to the metrics: key -> (unit, higher is better, title)
+#: columns the runner adds to the metrics: key -> (unit, higher is better, title).
+#: valid: % of scenes whose reconstruction passes ``Scene.validate`` (watertight, positive
+#: volume) and, with ``--verify``, the contact check of ``ovow.verify``; a scene the method
+#: fails on counts as invalid. stable: % that ``ovow.verify`` finds stable (``--verify``).
+#: time_per_frame_s: wall time of the method / frames. peak_mem_gb: peak resident memory of
+#: the process while the method runs (sampled every 20 ms; CPU memory, there is no GPU here).
 RUN_COLUMNS: dict[str, tuple[str, bool, str]] = {
     "valid": ("%", True, "Valid%"),
     "stable": ("%", True, "Stable%"),
@@ -141,8 +147,12 @@ def _generate(job: SceneJob) -> Path:
     """Make the job's sequence folder with ``ovow.synth.generate`` unless it is there already."""
     if (job.path / "gt").is_dir():
         return job.path
+    from ovow._mujoco import import_mujoco
     from ovow.synth import SynthConfig, generate
 
+    # pick the headless GL backend before anything imports mujoco without it (the settling
+    # simulation does), or the renderer finds no OpenGL platform
+    import_mujoco(render=True)
     suite = job.suite
     synth = SynthConfig(
         seed=job.seed, motion=job.motion, n_frames=suite.n_frames, size=suite.size, n_objects=suite.n_objects
@@ -193,9 +203,8 @@ def _verify(scene: Scene) -> tuple[bool, bool | None]:
     import ovow
 
     report = ovow.verify(scene)
-    fields = report if isinstance(report, dict) else vars(report)
-    valid = fields.get("valid")
-    return bool(fields["stable"]), None if valid is None else bool(valid)
+    valid = getattr(report, "valid", None)
+    return bool(report.stable), None if valid is None else bool(valid)
 
 
 def score_scene(job: SceneJob, config: BenchConfig) -> dict:
@@ -270,7 +279,8 @@ def aggregate(records: list[dict]) -> list[dict]:
     """One row per motion kind (static, rigid, deformable, as present) plus "all".
 
     Each row has ``motion``, ``n`` (scored scenes), ``failed`` and the mean of every
-    column over the scored scenes where it applies (None when it applies to none).
+    column over the scored scenes where it applies (None when it applies to none). The
+    valid-scene rate also counts every scene the *method* failed on, as invalid.
     """
     kinds = [k.value for k in Motion if any(r.get("motion") == k.value for r in records)]
     rows = []
@@ -280,18 +290,23 @@ def aggregate(records: list[dict]) -> list[dict]:
         row: dict = {"motion": kind, "n": len(ok), "failed": len(group) - len(ok)}
         for key in columns():
             values = [v for v in (m.get(key) for m in ok) if v is not None and math.isfinite(v)]
+            if key == "valid":
+                values += [0.0 for r in group if r.get("status") != "ok" and str(r.get("stage")).startswith("method")]
             row[key] = float(np.mean(values)) if values else None
         rows.append(row)
     return rows
 
 
-def format_table(rows: list[dict], title: str = "") -> str:
-    """The aggregate as a text table like the paper's Tab. 1/2 (columns that never apply left out)."""
+def format_table(rows: list[dict], title: str = "", *, first: str = "motion") -> str:
+    """The aggregate as a text table like the paper's Tab. 1/2 (columns that never apply left out).
+
+    ``first`` names the field of the first column (``motion``, or ``method`` for a comparison).
+    """
     keys = [k for k in columns() if any(row.get(k) is not None for row in rows)]
-    head = ["Motion", "N", "Fail"] + [f"{columns()[k][2]}{'↑' if columns()[k][1] else '↓'}" for k in keys]
+    head = [first.capitalize(), "N", "Fail"] + [f"{columns()[k][2]}{'↑' if columns()[k][1] else '↓'}" for k in keys]
     body = []
     for row in rows:
-        cells = [row["motion"], str(row["n"]), str(row["failed"])]
+        cells = [str(row[first]), str(row["n"]), str(row["failed"])]
         for k in keys:
             v = row.get(k)
             cells.append("-" if v is None else (f"{v:.1f}" if abs(v) >= 100 else f"{v:.3f}"))
@@ -317,6 +332,12 @@ class BenchResult:
 
     def table(self) -> str:
         return format_table(self.rows, title=f"ovow bench: {self.folder.name}")
+
+
+def format_comparison(results: list[BenchResult]) -> str:
+    """One row per method (its "all" row): every number beside its floor (issue 6)."""
+    rows = [{**result.rows[-1], "method": result.records[0]["method"] if result.records else "?"} for result in results]
+    return format_table(rows, title="all scenes, per method", first="method")
 
 
 def settings_hash(config: BenchConfig) -> str:
@@ -348,7 +369,8 @@ def run_bench(config: BenchConfig) -> BenchResult:
         raise BenchError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
     if config.masks not in ("gt", "none"):
         raise BenchError(f"--masks must be 'gt' or 'none', got {config.masks!r}")
-    folder = Path(config.out) / f"{config.method}-{settings_hash(config)}"
+    what = config.suite if config.data is None else f"data-{Path(config.data).resolve().name}"
+    folder = Path(config.out) / f"{what}-{config.method}-{settings_hash(config)}"
     jobs = scene_jobs(config)
     records = []
     for job in progress(jobs, desc=f"bench {config.method}"):

@@ -25,13 +25,12 @@ def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray):
     return scene
 
 
-def _occupancy(scene, points: np.ndarray) -> np.ndarray:
+def _occupancy(scene, points: np.ndarray, rays: int = 1) -> np.ndarray:
     import open3d as o3d
 
     if len(points) == 0:
         return np.zeros(0, bool)
-    # 3 rays with a majority vote tolerate small holes of reconstructed meshes
-    occ = scene.compute_occupancy(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)), nsamples=3)
+    occ = scene.compute_occupancy(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)), nsamples=rays)
     return occ.numpy().astype(bool)
 
 
@@ -51,13 +50,21 @@ class Solid:
     volume: float
     inside: np.ndarray  # (N, 3) stratified samples inside the mesh, object frame
     scene: object
+    rays: int  # rays per inside test: 1 for a closed mesh, 3 (majority vote) to tolerate holes
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which points (N, 3), object frame, are inside."""
+        return _occupancy(self.scene, points, self.rays)
 
     @classmethod
     def build(cls, vertices: np.ndarray, faces: np.ndarray, n_inside: int = 4000, seed: int = 0) -> Solid:
         """Stratified samples (one uniform point per cell of a lattice over the bounding box)
         kept where they are inside; unlike cell centres they do not alias with box faces."""
+        from ovow.scene import edges_watertight
+
         vertices = np.asarray(vertices, np.float64)
         scene = _raycasting_scene(vertices, faces)
+        rays = 1 if edges_watertight(np.asarray(faces)) else 3
         tri = vertices[faces]
         volume = abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
         lo, hi = vertices.min(axis=0), vertices.max(axis=0)
@@ -68,8 +75,8 @@ class Solid:
         axes = [lo[a] + h * (np.arange(max(int(np.ceil((hi[a] - lo[a]) / h)), 1)) + 0.5) for a in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         grid += np.random.default_rng(seed).uniform(-0.5 * h, 0.5 * h, grid.shape)
-        inside = grid[_occupancy(scene, grid)]
-        return cls(vertices, np.asarray(faces), volume, inside, scene)
+        inside = grid[_occupancy(scene, grid, rays)]
+        return cls(vertices, np.asarray(faces), volume, inside, scene, rays)
 
 
 def solid_iou(a: Solid, pose_a: np.ndarray, b: Solid, pose_b: np.ndarray) -> float:
@@ -89,8 +96,8 @@ def solid_iou(a: Solid, pose_a: np.ndarray, b: Solid, pose_b: np.ndarray) -> flo
     b_to_a = np.linalg.inv(pose_a) @ pose_b
     pa = a.inside @ a_to_b[:3, :3].T + a_to_b[:3, 3]
     pb = b.inside @ b_to_a[:3, :3].T + b_to_a[:3, 3]
-    f_ab = float(_occupancy(b.scene, pa).mean())
-    f_ba = float(_occupancy(a.scene, pb).mean())
+    f_ab = float(b.contains(pa).mean())
+    f_ba = float(a.contains(pb).mean())
     inter = 0.5 * (a.volume * f_ab + b.volume * f_ba)
     union = a.volume + b.volume - inter
     return float(np.clip(inter / union, 0.0, 1.0)) if union > 0 else 0.0
@@ -104,7 +111,7 @@ class SurfaceSamples:
     bary: np.ndarray  # (N, 3) barycentric weights
 
     @classmethod
-    def build(cls, vertices: np.ndarray, faces: np.ndarray, n: int = 3000, seed: int = 0) -> SurfaceSamples:
+    def build(cls, vertices: np.ndarray, faces: np.ndarray, n: int = 2000, seed: int = 0) -> SurfaceSamples:
         """Area-uniform samples: same mesh and seed give the same samples."""
         tri = np.asarray(vertices, np.float64)[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)

@@ -42,7 +42,7 @@ MIN_HULL_FRACTION = 1e-5
 
 @dataclass(frozen=True)
 class CollisionPreset:
-    """CoACD parameters for one quality level (names follow ``coacd.run_coacd``)."""
+    """CoACD parameters for one quality level (CoACD's own names, plus the input budget and time limit)."""
 
     #: concavity threshold: lower gives more, tighter hulls (CoACD default 0.05)
     threshold: float
@@ -50,27 +50,35 @@ class CollisionPreset:
     max_convex_hull: int
     #: simplify each hull to at most ``max_ch_vertex`` vertices (CoACD only applies the limit when set)
     decimate: bool
-    #: most vertices per hull (MuJoCo's own limit per mesh hull is large; fewer is faster)
+    #: most vertices per hull (fewer is faster to collide)
     max_ch_vertex: int
     #: seconds per object before it falls back to its convex hull
     timeout_s: float
     #: CoACD random seed: fixed so the same mesh gives the same hulls
     seed: int = 0
-    #: CoACD manifold-preprocessing voxel resolution (lower is faster and coarser)
-    preprocess_resolution: int = 50
+    #: meshes with more faces are simplified to this many (quadric decimation) before CoACD; 0 keeps all.
+    #: CoACD's cost grows with the face count, and hulls need no scan-level detail
+    max_input_faces: int = 0
     #: CoACD surface samples per concavity evaluation
     resolution: int = 2000
     #: Monte-Carlo tree search iterations per cut (the main cost)
     mcts_iterations: int = 150
+    #: Monte-Carlo tree search depth (cuts looked ahead)
+    mcts_max_depth: int = 3
+    #: voxel resolution of CoACD's manifold repair, used only for meshes that are not watertight
+    preprocess_resolution: int = 50
 
     def coacd_kwargs(self) -> dict:
-        """Keyword arguments for ``coacd.run_coacd``."""
+        """Keyword arguments for ``coacd.run_coacd`` (``preprocess_mode`` is chosen per mesh)."""
         kwargs = asdict(self)
         kwargs.pop("timeout_s")
+        kwargs.pop("max_input_faces")
         return kwargs
 
 
-#: Named presets. "hull" is the plain convex hull (no CoACD), for speed or for convex-only engines.
+#: Named presets, coarse to fine. "hull" is the plain convex hull (no CoACD).
+#: Times per object (~20k-face scans, one core, see benchmarks/bench_export.py): hull ~0.02 s,
+#: fast a few s, default ~2x fast, fine ~10x fast.
 PRESETS: dict[str, CollisionPreset] = {
     "hull": CollisionPreset(threshold=1.0, max_convex_hull=1, decimate=False, max_ch_vertex=256, timeout_s=10.0),
     "fast": CollisionPreset(
@@ -78,10 +86,11 @@ PRESETS: dict[str, CollisionPreset] = {
         max_convex_hull=8,
         decimate=True,
         max_ch_vertex=32,
-        timeout_s=20.0,
-        preprocess_resolution=30,
+        timeout_s=30.0,
+        max_input_faces=1000,
         resolution=1000,
-        mcts_iterations=60,
+        mcts_iterations=40,
+        mcts_max_depth=2,
     ),
     "default": CollisionPreset(
         threshold=0.1,
@@ -89,10 +98,13 @@ PRESETS: dict[str, CollisionPreset] = {
         decimate=True,
         max_ch_vertex=64,
         timeout_s=60.0,
-        preprocess_resolution=40,
-        mcts_iterations=100,
+        max_input_faces=2000,
+        resolution=1000,
+        mcts_iterations=60,
     ),
-    "fine": CollisionPreset(threshold=0.05, max_convex_hull=32, decimate=True, max_ch_vertex=128, timeout_s=180.0),
+    "fine": CollisionPreset(
+        threshold=0.05, max_convex_hull=32, decimate=True, max_ch_vertex=128, timeout_s=300.0, max_input_faces=8000
+    ),
 }
 
 
@@ -189,10 +201,45 @@ def _clean_parts(parts, mesh_volume: float) -> list[tuple[np.ndarray, np.ndarray
     return out
 
 
-def _run_coacd(vertices: np.ndarray, faces: np.ndarray, kwargs: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    coacd = require("coacd", "convex decomposition (ovow export)")
+def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation (VTK, shipped with pyvista) to about ``target`` faces."""
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+    from vtkmodules.vtkFiltersCore import vtkQuadricDecimation
+
+    points = vtkPoints()
+    points.SetData(numpy_to_vtk(np.ascontiguousarray(vertices, dtype=np.float64), deep=True))
+    cells = vtkCellArray()
+    offsets = np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64)
+    cells.SetData(numpy_to_vtkIdTypeArray(offsets, deep=True), numpy_to_vtkIdTypeArray(faces.astype(np.int64).ravel(), deep=True))
+    poly = vtkPolyData()
+    poly.SetPoints(points)
+    poly.SetPolys(cells)
+    decimate = vtkQuadricDecimation()
+    decimate.SetInputData(poly)
+    decimate.SetTargetReduction(1.0 - target / len(faces))
+    decimate.Update()
+    out = decimate.GetOutput()
+    return (
+        vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64),
+        vtk_to_numpy(out.GetPolys().GetConnectivityArray()).reshape(-1, 3).astype(np.int64),
+    )
+
+
+def _run_coacd(vertices: np.ndarray, faces: np.ndarray, kwargs: dict, max_input_faces: int = 0):
+    """CoACD parts [(vertices, faces), ...] of a mesh, simplified first when it has more than ``max_input_faces``."""
+    from ovow.scene import edges_watertight
+
+    if max_input_faces and len(faces) > max_input_faces:
+        small = _simplify(vertices, faces, max_input_faces)
+        if edges_watertight(small[1]):  # keep the original if decimation opened the surface
+            vertices, faces = small
+    coacd = require("coacd", "convex decomposition (ovow export)")  # after VTK: import order matters for some builds
     coacd.set_log_level("error")
-    parts = coacd.run_coacd(coacd.Mesh(vertices, faces), **kwargs)
+    # CoACD's manifold repair (a voxel remesh) is the slow part and only needed for open meshes
+    mode = "off" if edges_watertight(faces) else "auto"
+    parts = coacd.run_coacd(coacd.Mesh(vertices, faces), preprocess_mode=mode, **kwargs)
     return [(np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)) for v, f in parts]
 
 
@@ -204,7 +251,8 @@ def _child_main(src: str, dst: str) -> None:
     """
     with np.load(src, allow_pickle=False) as data:
         vertices, faces, kwargs = data["vertices"], data["faces"], json.loads(str(data["kwargs"]))
-    parts = _run_coacd(vertices, faces, kwargs)
+        max_input_faces = int(data["max_input_faces"])
+    parts = _run_coacd(vertices, faces, kwargs, max_input_faces)
     arrays = {}
     for i, (v, f) in enumerate(parts):
         arrays[f"v{i}"], arrays[f"f{i}"] = v, f
@@ -217,13 +265,18 @@ def _child_main(src: str, dst: str) -> None:
 
 
 def _key(mesh: Mesh, preset: CollisionPreset, *, fallback: bool) -> str:
-    import coacd
+    from importlib.metadata import PackageNotFoundError, version
 
+    try:  # not ``import coacd``: loading it in this process breaks a later ``import open3d``
+        coacd_version = version("coacd")
+    except PackageNotFoundError:
+        coacd_version = "?"
     h = hashlib.sha256()
-    params = preset.coacd_kwargs()
+    params = asdict(preset)
+    params.pop("timeout_s")
     if fallback:  # a fallback depends on the time limit; a CoACD result does not
         params["timeout_s"] = preset.timeout_s
-    header = {"v": CACHE_VERSION, "coacd": getattr(coacd, "__version__", "?"), "params": params, "fallback": fallback}
+    header = {"v": CACHE_VERSION, "coacd": coacd_version, "params": params, "fallback": fallback}
     h.update(json.dumps(header, sort_keys=True).encode())
     h.update(np.ascontiguousarray(mesh.vertices, dtype="<f8").tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype="<i8").tobytes())
@@ -318,6 +371,7 @@ def _start(job: _Job, tmp: Path, index: int) -> None:
         vertices=job.mesh.vertices,
         faces=job.mesh.faces,
         kwargs=np.array(json.dumps(job.preset.coacd_kwargs())),
+        max_input_faces=np.array(job.preset.max_input_faces),
     )
     code = "import sys; from ovow.export.collision import _child_main; _child_main(sys.argv[1], sys.argv[2])"
     # the child must import this ovow even when it is run from a source tree, not installed

@@ -108,15 +108,79 @@ def _velocities(poses: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
     return lin, ang
 
 
-def _obj_bytes(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None) -> bytes:
-    """Wavefront OBJ text at full float64 precision (MuJoCo reads ``v`` / ``vt`` / ``f``)."""
-    lines = [f"v {_num(x)} {_num(y)} {_num(z)}" for x, y, z in vertices]
+def _obj_bytes(
+    vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None, face_uv: np.ndarray | None = None
+) -> bytes:
+    """Wavefront OBJ text at full float64 precision (MuJoCo reads ``v`` / ``vt`` / ``f``).
+
+    ``uv`` (K, 2) texture coordinates, one per vertex, or indexed per face corner by
+    ``face_uv`` (F, 3) when given.
+    """
+    # Python floats print as their shortest exact repr; map/format keeps this fast for scans
+    lines = list(map("v {!r} {!r} {!r}".format, *np.asarray(vertices, dtype=np.float64).T.tolist()))
+    one = (np.asarray(faces, dtype=np.int64) + 1).T.tolist()
     if uv is None:
-        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+        lines += map("f {} {} {}".format, *one)
     else:
-        lines += [f"vt {_num(u)} {_num(v)}" for u, v in uv]
-        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in faces]
+        lines += map("vt {!r} {!r}".format, *np.asarray(uv, dtype=np.float64).T.tolist())
+        if face_uv is None:
+            lines += map("f {0}/{0} {1}/{1} {2}/{2}".format, *one)
+        else:
+            tex = (np.asarray(face_uv, dtype=np.int64) + 1).T.tolist()
+            lines += map("f {}/{} {}/{} {}/{}".format, one[0], tex[0], one[1], tex[1], one[2], tex[2])
     return ("\n".join(lines) + "\n").encode("ascii")
+
+
+#: texels per side of one palette cell (several, so texture filtering does not blend neighbours)
+PALETTE_CELL = 4
+#: most colours in a palette texture; more are quantised to 4 bits per channel (4096 colours)
+PALETTE_MAX = 4096
+
+
+def _palette_texture(mesh) -> tuple[bytes, np.ndarray, np.ndarray]:
+    """Vertex colours as a texture MuJoCo can show: one flat colour per face, from a palette image.
+
+    MuJoCo has no per-vertex colours. Each face gets the mean colour of its corners,
+    the distinct face colours become cells of a PNG, and every corner of a face points
+    at its cell's centre. Returns PNG bytes, uv (K, 2) in OBJ convention (v up) and
+    per-face uv indices (F, 3).
+    """
+    import cv2
+
+    face_rgb = np.round(mesh.vertex_colors[mesh.faces, :3].astype(np.float64).mean(axis=1)).astype(np.uint8)
+    palette, index = np.unique(face_rgb, axis=0, return_inverse=True)
+    if len(palette) > PALETTE_MAX:
+        face_rgb = (face_rgb & 0xF0) | 0x08
+        palette, index = np.unique(face_rgb, axis=0, return_inverse=True)
+    cols = int(np.ceil(np.sqrt(len(palette))))
+    rows = int(np.ceil(len(palette) / cols))
+    image = np.zeros((rows * PALETTE_CELL, cols * PALETTE_CELL, 3), dtype=np.uint8)
+    k = np.arange(len(palette))
+    r, c = k // cols, k % cols
+    for dy in range(PALETTE_CELL):
+        for dx in range(PALETTE_CELL):
+            image[r * PALETTE_CELL + dy, c * PALETTE_CELL + dx] = palette
+    u = (c + 0.5) / cols
+    v = 1.0 - (r + 0.5) / rows  # OBJ's v runs up the image; MuJoCo flips it back when loading
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise ExportError("OpenCV could not encode the palette texture as PNG")
+    face_uv = np.repeat(index.reshape(-1, 1), 3, axis=1)
+    return png.tobytes(), np.stack([u, v], axis=1), face_uv
+
+
+def _extent(scene: Scene) -> float:
+    """Diagonal (m) of a box holding every object over the video, from transformed mesh boxes (cheap)."""
+    corners = []
+    for inst in scene.instances:
+        local = inst.mesh.vertices if inst.vertices is None else inst.vertices.reshape(-1, 3)
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        corners.append(np.einsum("tij,kj->tki", inst.poses[:, :3, :3], box).reshape(-1, 3) + np.repeat(inst.poses[:, :3, 3], 8, axis=0))
+    if not corners:
+        return 0.0
+    pts = np.concatenate(corners)
+    return float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
 
 
 def _asset(assets: dict[str, bytes], data: bytes, ext: str) -> str:
@@ -218,7 +282,7 @@ def build_spec(
     assets: dict[str, bytes] = {}
 
     # ground plane and key light
-    size = config.ground_size or max(2.0, 2.0 * scene.diagonal)
+    size = config.ground_size or max(2.0, 2.0 * _extent(scene))
     normal = scene.ground.normal
     spec.worldbody.add_geom(
         name=GROUND,
@@ -247,10 +311,7 @@ def build_spec(
         pose = inst.poses[frame]
         rgba = base_rgba(inst.mesh)
         material = spec.add_material(name=f"{name}_material", rgba=rgba.tolist())
-        if inst.mesh.vertex_colors is not None and np.ptp(inst.mesh.vertex_colors, axis=0).any():
-            report["warnings"].append(
-                f"{inst.label!r}: MuJoCo has no per-vertex colours; its mean vertex colour is used"
-            )
+        varied_colours = inst.mesh.vertex_colors is not None and bool(np.ptp(inst.mesh.vertex_colors, axis=0).any())
         if inst.motion == Motion.DEFORMABLE:
             body = spec.worldbody.add_body(name=name, mocap=True, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
             points, tets = tetrahedralize(inst.mesh, edge_length_fac=config.flex.edge_length_fac, cache_dir=cache)
@@ -281,13 +342,18 @@ def build_spec(
         if not (fix_static and inst.motion == Motion.STATIC):
             body.add_freejoint(name=f"{name}_free")
         mesh = inst.mesh
+        uv = face_uv = png = None
         if mesh.texture is not None:
-            tex = spec.add_texture(
-                name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D, file=_asset(assets, texture_png(mesh), "png")
-            )
+            png, uv = texture_png(mesh), mesh.uv
+        elif varied_colours:
+            png, uv, face_uv = _palette_texture(mesh)
+        if png is not None:
+            tex = spec.add_texture(name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D, file=_asset(assets, png, "png"))
             material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
-            material.rgba = [1.0, 1.0, 1.0, 1.0]
-        visual = spec.add_mesh(name=f"{name}_visual", file=_asset(assets, _obj_bytes(mesh.vertices, mesh.faces, mesh.uv), "obj"))
+            material.rgba = [1.0, 1.0, 1.0, float(rgba[3])]
+        visual = spec.add_mesh(
+            name=f"{name}_visual", file=_asset(assets, _obj_bytes(mesh.vertices, mesh.faces, uv, face_uv), "obj")
+        )
         # shell inertia: MuJoCo never fails on a thin visual mesh ("mesh volume is too small")
         visual.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
         body.add_geom(

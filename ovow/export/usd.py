@@ -287,7 +287,12 @@ def _ground(stage, scene: Scene) -> None:
     pose[:3, 3] = -scene.ground.offset * n  # the plane point closest to the origin
     plane = UsdGeom.Plane.Define(stage, "/World/Ground")
     plane.CreateAxisAttr("Z")
-    size = max(10.0, 4.0 * scene.diagonal) if scene.instances else 10.0
+    # a generous square: 4x the span of the objects' paths (cheaper than scene.diagonal over every frame)
+    size = 10.0
+    if scene.instances:
+        centres = np.concatenate([inst.poses[:, :3, 3] for inst in scene.instances])
+        radius = max(float(np.linalg.norm(inst.mesh.vertices, axis=1).max()) for inst in scene.instances)
+        size = max(size, 4.0 * float(np.linalg.norm(np.ptp(centres, axis=0) + 2.0 * radius)))
     plane.CreateWidthAttr(size)
     plane.CreateLengthAttr(size)
     plane.CreateExtentAttr(Vt.Vec3fArray([(-size / 2, -size / 2, 0.0), (size / 2, size / 2, 0.0)]))
@@ -313,7 +318,9 @@ def _instance(stage, inst: Instance, name: str, hull_set, folder: Path, files: l
     if inst.motion == Motion.DEFORMABLE:
         points, extent = mesh.GetPointsAttr(), mesh.GetExtentAttr()
         verts32 = np.ascontiguousarray(inst.vertices, dtype=np.float32)
-        lo, hi = verts32.min(axis=1), verts32.max(axis=1)
+        # (T, 3, V) layout: numpy reduces a long contiguous last axis ~10x faster than a strided middle one
+        by_axis = np.ascontiguousarray(verts32.transpose(0, 2, 1))
+        lo, hi = by_axis.min(axis=2), by_axis.max(axis=2)
         for t in range(len(verts32)):
             points.Set(Vt.Vec3fArray.FromNumpy(verts32[t]), float(t))
             extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([lo[t], hi[t]])), float(t))

@@ -81,21 +81,47 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     return dataclasses.replace(aligned, instances=tuple(instances), meta=meta)
 
 
+def load_cloud(path) -> np.ndarray:
+    """(N, 3) float64 points from ``.npy`` (an (N, 3) array) or any point cloud file Open3D reads (.ply, .pcd, .xyz)."""
+    from pathlib import Path
+
+    from ovow.errors import InputError, require
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"point cloud {path} does not exist; give a .npy (N, 3) array or a .ply / .pcd / .xyz file")
+    if path.suffix.lower() == ".npy":
+        points = np.load(path, allow_pickle=False)
+    else:
+        o3d = require("open3d", "reading point clouds")
+        points = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    points = np.asarray(points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
+        raise InputError(f"point cloud {path} must hold an (N, 3) array with N >= 3, got shape {points.shape}")
+    return points
+
+
 def _find_ground(scene: Scene, clouds: list[ContactCloud], cloud, diagonal: float, config: AssemblyConfig):
     """Ground of ``scene`` from ``cloud`` (or the objects' points at frame 0) and what was found."""
     points0 = []
     for inst, cc in zip(scene.instances, clouds):
         pts = cc.local(inst.local_vertices(0), rigid=inst.vertices is None).points
         points0.append(pts @ inst.poses[0, :3, :3].T + inst.poses[0, :3, 3])
-    static = [p for p, inst in zip(points0, scene.instances) if inst.motion == Motion.STATIC]
     if cloud is None:
-        search, source = hull_band(np.concatenate(points0), config.plane_threshold * diagonal), "objects"
+        # the union's hull boundary holds the contact layer without planes slicing through
+        # curved objects; all points hold the plane most objects rest on when one is sunk
+        points = np.concatenate(points0)
+        rng = np.random.default_rng(config.seed)
+        subset = points[rng.choice(len(points), min(len(points), config.ransac_points), replace=False)]
+        search, source = [hull_band(subset, config.plane_threshold * diagonal), points], "objects"
     else:
-        search = np.asarray(cloud, np.float64)
-        if search.ndim != 2 or search.shape[1] != 3 or not np.isfinite(search).all():
-            raise AssemblyError(f"cloud must be a finite (N, 3) array of world points, got shape {search.shape}")
-        source = "cloud"
-    ground, info = estimate_ground(search, static or points0, scene.camera, diagonal, config)
+        points = np.asarray(cloud, np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or not np.isfinite(points).all():
+            raise AssemblyError(f"cloud must be a finite (N, 3) array of world points, got shape {points.shape}")
+        search, source = [points], "cloud"
+    # scored on every object at frame 0, not only static ones (the paper's V_static): the
+    # median over objects needs votes, and movers mostly rest on the ground too
+    ground, info = estimate_ground(points, points0, scene.camera, diagonal, config, search=search)
     info["source"] = source
     return ground, info
 
@@ -127,50 +153,85 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
         for i, res in zip(static, settle_frame(bodies, **kw)):
             dz[i] = res.dz
             results[i] = [res]
+    offsets = np.zeros(n)
     if movers:
-        target = np.zeros((n, T))
-        lower = np.zeros((n, T))
+        target, lower, mover_results = _settle_movers(scene, clouds, static, movers, caps, dz, kw)
+        if config.offset_movers:
+            # a mover that never touches anything in the whole video is offset, not flying
+            for i in movers:
+                offsets[i] = max(0.0, min(r.gap for r in mover_results[i]) - eps)
+            if offsets.any():
+                first = mover_results
+                dz[movers] = -offsets[movers, None]
+                target, lower, mover_results = _settle_movers(scene, clouds, static, movers, caps, dz, kw)
+                for i in movers:  # report the gaps as they were found, before the offset
+                    mover_results[i] = [dataclasses.replace(r, gap=f.gap) for r, f in zip(mover_results[i], first[i])]
+        results.update(mover_results)
         for i in movers:
-            results[i] = []
-        for t in progress(range(T), "assembly: contact per frame"):
-            bodies = _bodies(scene, clouds, static, t, False, caps, dz) + _bodies(scene, clouds, movers, t, True, caps, dz)
-            for i, res in zip(static + movers, settle_frame(bodies, **kw)):
-                if i in movers:
-                    target[i, t], lower[i, t] = res.dz, res.lower
-                    results[i].append(res)
-        for i in movers:
-            dz[i] = smooth_corrections(target[i], lower[i], config.smooth_lambda)
-    records = {scene.instances[i].label: _record(scene.instances[i].motion, dz[i], results[i]) for i in range(n)}
+            contact = np.array([r.contact for r in mover_results[i]])
+            z = scene.instances[i].poses[:, 2, 3]
+            dz[i] = smooth_corrections(target[i], lower[i], config.smooth_lambda, z, contact)
+    records = {
+        inst.label: _record(inst.motion, dz[i], results[i], offsets[i]) for i, inst in enumerate(scene.instances)
+    }
     return dz, records
 
 
-def smooth_corrections(target: np.ndarray, lower: np.ndarray, lam: float) -> np.ndarray:
-    """Per-frame corrections made smooth in time without penetrating.
+def _settle_movers(scene: Scene, clouds, static: list[int], movers: list[int], caps, dz: np.ndarray, kw: dict):
+    """Per-frame settling of the movers on the settled static objects: targets, lower bounds, results."""
+    n, T = dz.shape
+    target = np.zeros((n, T))
+    lower = np.zeros((n, T))
+    results: dict[int, list[Settled]] = {i: [] for i in movers}
+    for t in progress(range(T), "assembly: contact per frame"):
+        bodies = _bodies(scene, clouds, static, t, False, caps, dz) + _bodies(scene, clouds, movers, t, True, caps, dz)
+        for i, res in zip(static + movers, settle_frame(bodies, **kw)):
+            if res is not None:
+                target[i, t], lower[i, t] = res.dz, res.lower
+                results[i].append(res)
+    return target, lower, results
 
-    Solves ``min_x |x - target|^2 + lam |D2 x|^2  s.t.  x >= lower`` (D2: second
-    differences), a bounded sparse least-squares problem.
+
+def smooth_corrections(
+    target: np.ndarray, lower: np.ndarray, lam: float, z: np.ndarray | None = None, contact: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-frame corrections chosen so the corrected height is smooth in time while in contact.
+
+    Solves ``min_x |x - target|^2 + lam |D2 (z + x)|^2  s.t.  x >= lower``, where D2 takes
+    second differences over frames in contact only (frames in flight keep their tracked
+    motion), as a bounded sparse least-squares problem. The per-frame rule of eq. 12
+    leaves an object resting on its support anywhere in the contact band [-eps, eps]
+    frame by frame, which shows as jitter; the smoothing keeps it still.
 
     Parameters
     ----------
     target : (T,) float64, the per-frame corrections of eq. 12 (m)
     lower : (T,) float64, the smallest correction keeping penetration within eps at each frame (m)
     lam : weight of the second differences (frames^-2); 0 returns ``target``
+    z : (T,) float64, the object's height before correction (m); default zeros (smooth the corrections)
+    contact : (T,) bool, frames in contact with a support; default all
     """
     T = len(target)
-    if lam == 0 or T < 3:
-        return np.maximum(target, lower)
+    lb = np.minimum(lower, target)
+    z = np.zeros(T) if z is None else np.asarray(z, np.float64)
+    contact = np.ones(T, bool) if contact is None else np.asarray(contact, bool)
+    rows = np.flatnonzero(contact[:-2] & contact[1:-1] & contact[2:]) if T >= 3 else np.zeros(0, int)
+    if lam == 0 or len(rows) == 0:
+        return np.maximum(target, lb)
     from scipy import sparse
     from scipy.optimize import lsq_linear
 
-    D2 = sparse.diags([np.ones(T - 2), -2 * np.ones(T - 2), np.ones(T - 2)], [0, 1, 2], shape=(T - 2, T))
+    n = len(rows)
+    D2 = sparse.csr_matrix(
+        (np.tile([1.0, -2.0, 1.0], n), (np.repeat(np.arange(n), 3), (rows[:, None] + np.arange(3)).ravel())), shape=(n, T)
+    )
     A = sparse.vstack([sparse.eye(T), np.sqrt(lam) * D2]).tocsr()
-    b = np.concatenate([target, np.zeros(T - 2)])
-    lb = np.minimum(lower, target)
+    b = np.concatenate([target, -np.sqrt(lam) * (D2 @ z)])
     sol = lsq_linear(A, b, bounds=(lb, np.full(T, np.inf)), method="trf", lsmr_tol="auto", tol=1e-12)
     return np.maximum(sol.x, lb)
 
 
-def _record(motion: Motion, dz: np.ndarray, results: list[Settled]) -> dict:
+def _record(motion: Motion, dz: np.ndarray, results: list[Settled], offset: float) -> dict:
     supports = Counter(r.support for r in results)
     gaps = np.array([r.gap for r in results])
     rec = {
@@ -181,6 +242,7 @@ def _record(motion: Motion, dz: np.ndarray, results: list[Settled]) -> dict:
         "gap_before_m": float(gaps[0]),
     }
     if motion != Motion.STATIC:
+        rec["offset_m"] = float(offset)
         rec["supports"] = dict(sorted(supports.items()))
         rec["frames_lifted"] = int((dz > 0).sum())
         rec["frames_dropped"] = int((dz < 0).sum())

@@ -35,15 +35,22 @@ class AssemblyConfig:
     """N_asm: assembly passes per frame, to resolve cascading support (paper: 2)."""
     plane_threshold: float = 0.005
     """RANSAC inlier band, fraction of the diagonal (not in the paper; depth noise sets it)."""
-    ransac_iterations: int = 2000
+    ransac_iterations: int = 1000
     """RANSAC iterations per candidate plane (Open3D ``segment_plane``)."""
-    above_slack: float = 0.05
-    """Candidates whose above-plane ratio r_j is within this of the best compete on contact proximity."""
+    ransac_points: int = 3000
+    """RANSAC searches a seeded random subset of this many points (speed); the chosen plane is refined on all."""
+    max_camera_roll_deg: float = 45.0
+    """Camera-up prior, extended: a floor candidate must be filmed from above with its normal
+    within this of the image vertical (the paper uses the camera only for the normal's sign)."""
     cap_static: bool = False
     """Apply delta_max to static objects too. The cap exists so a mover seen in flight is not
     snapped down; a static object is never in flight, so by default it settles fully (extension)."""
+    offset_movers: bool = True
+    """A mover that comes no closer than eps to any support in the whole video is offset (depth
+    or scale bias), not in flight: its smallest gap is removed from every frame, uncapped, before
+    the per-frame rule (extension; the paper caps every frame at delta_max)."""
     smooth_lambda: float = 10.0
-    """Weight of second differences (per frame^2) when smoothing a mover's corrections over time;
+    """Weight of the second differences (per frame^2) of a mover's corrected height while in contact;
     0 applies the per-frame corrections as they are (extension: the paper corrects each frame alone)."""
     n_samples: int = 2000
     """Surface samples per object added to its vertices for contact queries, so coarse meshes
@@ -60,10 +67,10 @@ class AssemblyConfig:
         for name in ("p_contact", "p_bot"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "above_slack", "smooth_lambda"):
+        for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "smooth_lambda", "max_camera_roll_deg"):
             if not getattr(self, name) >= 0.0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("n_plane", "n_asm", "ransac_iterations"):
+        for name in ("n_plane", "n_asm", "ransac_iterations", "ransac_points"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_samples < 0:
@@ -87,11 +94,11 @@ class VerifyConfig:
     max_rotation_deg: float = 10.0
     """Stable: no object turns more than this (degrees) at any time of the run."""
     rest_speed: float = 0.01
-    """At rest: final linear speed below this (m/s) ..."""
+    """At rest: final linear speed of the centre of mass below this (m/s), with the angular one below rest_angular_speed."""
     rest_angular_speed: float = 0.1
-    """... and final angular speed below this (rad/s)."""
-    contact_tol: float = 0.004
-    """Valid: initial penetration and float gap at most this (m), the contact band of a valid scene."""
+    """At rest: final angular speed below this (rad/s)."""
+    contact_tol: float = 0.005
+    """Valid: initial penetration and float gap at most this fraction of the scene diagonal (0.5 %, 2.5 eps)."""
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -108,3 +115,19 @@ def with_overrides(config, overrides: dict[str, Any]):
             f"unknown {type(config).__name__} option(s) {unknown}; valid options are {sorted(names)}"
         )
     return dataclasses.replace(config, **overrides)
+
+
+def field_docs(cls) -> dict[str, str]:
+    """``{field: first sentence of its docstring}`` of a config dataclass (for CLI help)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs

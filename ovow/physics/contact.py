@@ -139,6 +139,8 @@ class Settled:
     """'ground' or the label of the supporting object (last pass)"""
     gap: float
     """signed gap to the support before any correction (m); negative = penetration"""
+    contact: bool
+    """whether it ends within eps of its support (False: still floating, e.g. in flight)"""
 
 
 def bottom_indices(z: np.ndarray, p_bot: float) -> np.ndarray:
@@ -156,23 +158,24 @@ def correction(d_min: float, eps: float, cap: float) -> float:
     return 0.0
 
 
-def support_gap(bottom: np.ndarray, body: Body, tau: float, min_normal_z: float) -> float:
+def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: float) -> float:
     """Smallest vertical gap (m) from world points ``bottom`` (B, 3) to the upward surface of ``body`` (eq. 13).
 
-    Only bottom points within ``tau`` of the body's surface count (KD-tree nearest
+    Only bottom points within ``radius`` of the body's surface count (KD-tree nearest
     surface point), only where that surface faces up and lies under the point (not
     beside it: a mug next to a plate is not on the plate); the gap is the signed distance
     to the local tangent plane measured along +Z. ``inf`` when the body gives no support.
     """
     lo, hi = body.world_bounds()
     blo, bhi = bottom.min(axis=0), bottom.max(axis=0)
-    if (blo[:2] > hi[:2] + tau).any() or (bhi[:2] < lo[:2] - tau).any() or blo[2] > hi[2] + tau or bhi[2] < lo[2] - tau:
+    r = radius
+    if (blo[:2] > hi[:2] + r).any() or (bhi[:2] < lo[:2] - r).any() or blo[2] > hi[2] + r or bhi[2] < lo[2] - r:
         return np.inf
     local = bottom - body.t
     local[:, 2] -= body.dz
     local = local @ body.R  # R^T (p - t)
     cloud = body.cloud
-    dist, nn = cloud.tree().query(local, distance_upper_bound=tau)
+    dist, nn = cloud.tree().query(local, distance_upper_bound=radius)
     hit = np.isfinite(dist)
     if not hit.any():
         return np.inf
@@ -193,7 +196,10 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
 
     Bodies are processed from the lowest bottom up; each one is settled onto the ground
     or onto the closest upward surface of a body processed before it in the same pass.
-    Bodies with ``movable=False`` act as supports only. Mutates ``body.dz``.
+    Supports are searched within ``tau`` (eq. 13) and, for a body floating higher than
+    that, down to the ground, so a drop stops on the first surface below it instead of
+    passing through a thin object. Bodies with ``movable=False`` act as supports only.
+    Mutates ``body.dz``.
     """
     out: list[Settled | None] = [None] * len(bodies)
     first_gap = [np.nan] * len(bodies)
@@ -206,14 +212,17 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
             if body.movable:
                 bottom = body.world(bottoms[i])
                 d_min, support = float(bottom[:, 2].min()), "ground"
+                radius = max(tau, d_min)
                 for other in settled:
-                    gap = support_gap(bottom, other, tau, min_normal_z)
+                    gap = support_gap(bottom, other, radius, min_normal_z)
                     if gap < d_min:
                         d_min, support = gap, other.label
                 if np.isnan(first_gap[i]):
                     first_gap[i] = d_min
                 before = body.dz
-                body.dz += correction(d_min, eps, body.cap)
-                out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i])
+                step = correction(d_min, eps, body.cap)
+                body.dz += step
+                contact = d_min + step <= eps * (1 + 1e-9)
+                out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i], contact)
             settled.append(body)
     return out

@@ -11,13 +11,16 @@ from ovow.physics.config import AssemblyConfig
 from ovow.scene import Camera, Ground, Scene, invert_se3
 
 
-def plane_candidates(points: np.ndarray, n_plane: int, threshold: float, iterations: int, seed: int) -> list[dict]:
+def plane_candidates(
+    points: np.ndarray, n_plane: int, threshold: float, iterations: int, seed: int, max_points: int | None = None
+) -> list[dict]:
     """Up to ``n_plane`` planes found by iterative RANSAC, each one's inliers removed before the next.
 
     Parameters
     ----------
     points : (N, 3) float64, world, metres
     threshold : inlier distance (m)
+    max_points : search a seeded random subset of at most this many points (speed); None: all
 
     Returns
     -------
@@ -26,12 +29,15 @@ def plane_candidates(points: np.ndarray, n_plane: int, threshold: float, iterati
     o3d = require("open3d", "ground plane estimation")
     o3d.utility.random.seed(int(seed))
     remaining = np.asarray(points, np.float64)
+    if max_points is not None and len(remaining) > max_points:
+        remaining = remaining[np.random.default_rng(seed).choice(len(remaining), max_points, replace=False)]
     planes = []
     for _ in range(n_plane):
         if len(remaining) < 3:
             break
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        model, inliers = pcd.segment_plane(float(threshold), 3, int(iterations))
+        # 0.9999 confidence lets RANSAC stop early once a plane is found (Open3D's default never does)
+        model, inliers = pcd.segment_plane(float(threshold), 3, int(iterations), 0.9999)
         model = np.asarray(model, np.float64).ravel()
         norm = np.linalg.norm(model[:3])
         if len(inliers) < 3 or norm < 1e-12:
@@ -77,27 +83,40 @@ def orient_up(normal: np.ndarray, offset: float, camera: Camera) -> tuple[np.nda
     return normal, offset
 
 
-def score_plane(normal: np.ndarray, offset: float, objects: list[np.ndarray], eps: float, p: float) -> tuple[float, float]:
+def seen_from_above(normal: np.ndarray, offset: float, camera: Camera, max_roll_deg: float) -> bool:
+    """Whether the video could have filmed this plane as the floor: camera above it, image upright.
+
+    The camera centres must lie above the plane (median over frames), and the normal must
+    point up in the images within ``max_roll_deg`` of the image's vertical (cameras are
+    held without much roll), which rules out the side faces of objects lined up in a row.
+    """
+    height = np.median(camera.centers @ normal + offset)
+    normal_cam = camera.world_to_camera[:, :3, :3] @ normal
+    sideways = np.median(np.abs(normal_cam[:, 0]) / np.maximum(np.linalg.norm(normal_cam[:, :2], axis=1), 1e-12))
+    return bool(height > 0 and sideways <= np.sin(np.radians(max_roll_deg)))
+
+
+def score_plane(normal: np.ndarray, offset: float, objects: list[np.ndarray], tol: float, p: float) -> tuple[float, float]:
     """Above-plane ratio r_j and contact proximity d~_j of one candidate (section 3.4).
 
-    r_j is the fraction of all object points with signed distance >= -eps. The contact
-    proximity is the median of the bottom ``p`` of |distance|, taken per object and then
-    the median over objects: the ground touches most objects, while the face of a single
-    box (which the pooled statistic cannot tell from the ground) touches one.
+    r_j is the fraction of all object points with signed distance >= -tol. The contact
+    proximity is taken per object, then the median over objects: an object's contact is
+    its ``p`` quantile of *signed* distance (its bottom, which is ~0 when it rests on the
+    plane, negative when the plane cuts through it), and d~_j is the median of their
+    magnitudes. The median makes the ground the plane most objects rest on: one sunk or
+    lifted object, or the face of a single box, does not move it. The signed quantile
+    (rather than the paper's bottom p of |distance|) keeps planes that slice through
+    objects from scoring as contact.
 
     Parameters
     ----------
     objects : list of (N_i, 3) float64 world points, one array per object
+    tol : distance (m) below the plane still counted as above
     """
     signed = [pts @ normal + offset for pts in objects]
-    pooled = np.concatenate(signed)
-    ratio = float((pooled >= -eps).mean())
-    proximity = []
-    for d in signed:
-        a = np.abs(d)
-        k = max(1, int(np.ceil(p * len(a))))
-        proximity.append(float(np.median(np.partition(a, k - 1)[:k])))
-    return ratio, float(np.median(proximity))
+    ratio = float((np.concatenate(signed) >= -tol).mean())
+    contact = [abs(float(np.quantile(d, p))) for d in signed]
+    return ratio, float(np.median(contact))
 
 
 def estimate_ground(
@@ -106,23 +125,27 @@ def estimate_ground(
     camera: Camera,
     diagonal: float,
     config: AssemblyConfig,
+    *,
+    search: list[np.ndarray] | None = None,
 ) -> tuple[Ground, dict]:
     """The ground plane of the scene: RANSAC candidates, oriented and scored (eq. 10).
 
     Parameters
     ----------
-    points : (N, 3) float64 world points searched for planes (the scene cloud, or object points)
-    objects : list of (N_i, 3) float64 world points of the (static) objects, used for scoring;
-        a candidate must touch them (contact proximity <= tau_contact) to be chosen, when one does
+    points : (N, 3) float64 world points the plane is refined on (the scene cloud, or object points)
+    objects : list of (N_i, 3) float64 world points of the (static) objects, used for scoring
     camera : the scene camera (for the camera-up prior)
     diagonal : scene diagonal (m); tolerances are fractions of it
+    search : point sets searched for N_plane candidates each (default: ``[points]``)
 
     Returns
     -------
-    (Ground, info) where info records every candidate and the one chosen.
+    (Ground, info) where info records every candidate (``{"0": {...}, ...}``) and the one chosen.
     """
     band = config.plane_threshold * diagonal
-    planes = plane_candidates(points, config.n_plane, band, config.ransac_iterations, config.seed)
+    planes = []
+    for pts in [points] if search is None else search:
+        planes += plane_candidates(pts, config.n_plane, band, config.ransac_iterations, config.seed, config.ransac_points)
     if not planes:
         raise AssemblyError(
             f"no ground plane found in {len(points)} points; pass the scene point cloud (cloud=..., "
@@ -135,26 +158,27 @@ def estimate_ground(
         plane["above_ratio"], plane["proximity_m"] = score_plane(
             plane["normal"], plane["offset"], objects, tol, config.p_contact
         )
-    # jointly: a support plane touches the objects (proximity within tau_contact), the
-    # highest above-plane ratios among those compete, and the closest contact wins
-    touching = [i for i, p in enumerate(planes) if p["proximity_m"] <= config.tau_contact * diagonal]
-    pool = touching or list(range(len(planes)))
-    best_ratio = max(planes[i]["above_ratio"] for i in pool)
-    contenders = [i for i in pool if planes[i]["above_ratio"] >= best_ratio - config.above_slack]
-    chosen = min(contenders, key=lambda i: planes[i]["proximity_m"])
+        plane["seen_from_above"] = seen_from_above(plane["normal"], plane["offset"], camera, config.max_camera_roll_deg)
+    # jointly: among floors the camera films from above (all candidates if none is), the
+    # closest contact wins; candidates within tol of it are decided by the above-plane ratio
+    pool = [i for i, p in enumerate(planes) if p["seen_from_above"]] or list(range(len(planes)))
+    best = min(planes[i]["proximity_m"] for i in pool)
+    contenders = [i for i in pool if planes[i]["proximity_m"] <= best + tol]
+    chosen = max(contenders, key=lambda i: planes[i]["above_ratio"])
     normal, offset = _refine(points, planes[chosen]["normal"], planes[chosen]["offset"], config, diagonal)
     info = {
         "chosen": chosen,
-        "candidates": [
-            {
+        "candidates": {
+            str(k): {
                 "normal": p["normal"].tolist(),
                 "offset": p["offset"],
                 "inliers": p["inliers"],
                 "above_ratio": p["above_ratio"],
                 "proximity_m": p["proximity_m"],
+                "seen_from_above": p["seen_from_above"],
             }
-            for p in planes
-        ],
+            for k, p in enumerate(planes)
+        },
     }
     return Ground(normal, offset), info
 

@@ -188,7 +188,7 @@ def verify(
     max_rot = np.zeros(len(bids))
     flex_max = np.zeros(len(flexes))
     steps = int(round(seconds / model.opt.timestep))
-    recorder = _Recorder(mujoco, model, video, scene) if video is not None else None
+    recorder = _Recorder(mujoco, model, video, scene, data) if video is not None else None
     wall = 0.0
     for k in range(steps):
         t0 = time.perf_counter()
@@ -327,7 +327,7 @@ def _flex_velocity(model, data, fid: int) -> np.ndarray:
 class _Recorder:
     """Renders the run from the video camera at the scene's frame rate into an .mp4 or PNG frames."""
 
-    def __init__(self, mujoco, model, path, scene: Scene):
+    def __init__(self, mujoco, model, path, scene: Scene, data):
         from ovow._mujoco import make_renderer
 
         self.mujoco = mujoco
@@ -339,6 +339,7 @@ class _Recorder:
         self.renderer = make_renderer(model, self.height, self.width)
         self.camera = model.camera("video").id
         self.frames: list[np.ndarray] = []
+        self.maybe_capture(data, 0.0)  # the starting state is the first frame
 
     def maybe_capture(self, data, t: float) -> None:
         if t + 1e-9 >= self.next_t:

@@ -23,15 +23,17 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 
 class CameraEstimator(Protocol):
-    """Per-frame intrinsics and extrinsics of the input: ``(seq, *, static_mask_fn, config) -> Camera``."""
+    """Per-frame intrinsics and extrinsics: ``(seq, *, static_mask_fn, config) -> Camera`` (or a
+    :class:`~ovow.recon.camera.CameraResult`, which adds what the stage found)."""
 
     def __call__(self, seq, *, static_mask_fn=None, config=None) -> Camera: ...
 
 
 class Segmenter(Protocol):
-    """Scene decomposition: ``(seq, camera, config) -> list[Track]`` (labels + per-frame masks)."""
+    """Scene decomposition: ``(seq, camera, config, *, labeller) -> list[Track]`` (labels + per-frame
+    masks), or a :class:`~ovow.recon.segment.Decomposition`, which adds the support plane."""
 
-    def __call__(self, seq, camera: Camera, config=None) -> list: ...
+    def __call__(self, seq, camera: Camera, config=None, *, labeller=None) -> list: ...
 
 
 class Mesher(Protocol):
@@ -55,9 +57,9 @@ class Labeller(Protocol):
 
 
 class LightingEstimator(Protocol):
-    """Environment lighting from the background pixels: ``(seq, camera, background_masks) -> Lighting``."""
+    """Environment lighting from the background pixels; ``up`` (3,) is the world's vertical when known."""
 
-    def __call__(self, seq, camera: Camera, background_masks: np.ndarray | None) -> Lighting: ...
+    def __call__(self, seq, camera: Camera, background_masks: np.ndarray | None, *, up=None) -> Lighting: ...
 
 
 @dataclass(frozen=True)
@@ -94,9 +96,10 @@ class Backend:
         try:
             module = importlib.import_module(module_name)
         except ImportError as exc:
-            raise MissingDependencyError(
-                module_name.split(".")[0], f"the {self.stage} backend {self.name!r}", self.install or None
-            ) from exc
+            if self.neural:
+                raise ReconstructionError(f"the {self.stage} backend {self.name!r} is not installed: {self.install}"
+                                          ) from exc
+            raise MissingDependencyError(exc.name or module_name, f"the {self.stage} backend {self.name!r}") from exc
         try:
             return getattr(module, attr)
         except AttributeError as exc:
@@ -105,7 +108,14 @@ class Backend:
             ) from exc
 
 
-_GPU = "; needs a CUDA GPU and the model weights (not available on CPU in this release)"
+# No ovow adapter for the paper's models ships yet; the hints say where each model lives and
+# how an adapter plugs in, rather than naming a pip package that does not exist.
+_PLUGIN = ("not packaged for ovow in this release (CUDA GPU + weights): wrap {repo} in a package named {module} "
+           "exposing the stage's Protocol, or call ovow.recon.backends.register()")
+
+
+def _hint(repo: str, target: str) -> str:
+    return _PLUGIN.format(repo=repo, module=target.split(":")[0])
 
 #: stage -> name -> Backend. The first entry of each stage is its default.
 REGISTRY: dict[str, dict[str, Backend]] = {}
@@ -119,30 +129,32 @@ def register(backend: Backend) -> None:
 for _b in (
     Backend("camera", "odometry", "ovow.recon.camera:track_camera", "", False,
             "static camera detected, else Open3D RGB-D odometry on the background, keyframe-chained"),
-    Backend("camera", "vggt", "ovow_vggt:estimate_camera", "pip install ovow-vggt" + _GPU, True,
+    Backend("camera", "vggt", "ovow_vggt:estimate_camera", _hint("github.com/facebookresearch/vggt", "ovow_vggt"), True,
             "VGGT extrinsics, intrinsics and depth (the paper's scene geometry model)"),
     Backend("depth", "sensor", "ovow.recon.pipeline:sensor_depth", "", False,
             "depth from the RGB-D input as recorded"),
-    Backend("depth", "vggt", "ovow_vggt:estimate_depth", "pip install ovow-vggt" + _GPU, True,
+    Backend("depth", "vggt", "ovow_vggt:estimate_depth", _hint("github.com/facebookresearch/vggt", "ovow_vggt"), True,
             "monocular video depth for RGB-only input"),
     Backend("segment", "geometric", "ovow.recon.segment:decompose", "", False,
             "given masks, else RANSAC support planes + depth/crease/colour components + 3D Hungarian tracking"),
-    Backend("segment", "sam3", "ovow_sam3:segment", "pip install ovow-sam3" + _GPU, True,
+    Backend("segment", "sam3", "ovow_sam3:segment", _hint("github.com/facebookresearch/sam3", "ovow_sam3"), True,
             "SAM3 text-prompted video segmentation"),
     Backend("label", "shape-colour", "ovow.recon.labels:describe", "", False,
             "noun from shape and size, adjective from the dominant colour (e.g. red_box)"),
-    Backend("label", "qwen3-vl", "ovow_qwen3vl:describe", "pip install ovow-qwen3vl" + _GPU, True,
+    Backend("label", "qwen3-vl", "ovow_qwen3vl:describe", _hint("github.com/QwenLM/Qwen3-VL", "ovow_qwen3vl"), True,
             "Qwen3-VL open-vocabulary naming and description"),
     Backend("mesh", "tsdf", "ovow.recon.mesh:reconstruct_mesh", "", False,
             "TSDF fusion (VoxelBlockGrid) + space carving + fill to support, watertight"),
-    Backend("mesh", "hi3dgen", "ovow_hi3dgen:reconstruct_mesh", "pip install ovow-hi3dgen" + _GPU, True,
+    Backend("mesh", "hi3dgen", "ovow_hi3dgen:reconstruct_mesh",
+            _hint("github.com/Stable-X/Hi3DGen (with FLUX.2 inpainting)", "ovow_hi3dgen"), True,
             "FLUX.2 amodal inpainting + Hi3DGen image-to-3D (canonical scale; the scale stage applies)"),
-    Backend("mesh", "motion324", "ovow_motion324:reconstruct_mesh", "pip install ovow-motion324" + _GPU, True,
+    Backend("mesh", "motion324", "ovow_motion324:reconstruct_mesh",
+            _hint("the Motion324 model (paper ref. motion324)", "ovow_motion324"), True,
             "Motion324 topology-consistent mesh sequences for deformables"),
     Backend("track", "icp", "ovow.recon.track:track_instance", "", False,
             "mask-gated point-to-plane / coloured ICP, FPFH+RANSAC re-registration"),
     Backend("track", "foundationpose", "ovow_foundationpose:track_instance",
-            "pip install ovow-foundationpose" + _GPU, True, "FoundationPose render-and-compare tracking"),
+            _hint("github.com/NVlabs/FoundationPose", "ovow_foundationpose"), True, "FoundationPose render-and-compare tracking"),
     Backend("lighting", "background", "ovow.recon.lighting:estimate_lighting", "", False,
             "equirectangular environment map from the background pixels"),
 ):

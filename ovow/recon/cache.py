@@ -6,8 +6,8 @@ intrinsics and fps, the configuration of every stage, the backends chosen and th
 version, so any change to what would be computed gives a new key. Entries are scene
 bundles written atomically (a crash never leaves a half entry that later reads as a hit).
 
-Location: ``$OVOW_CACHE`` if set (``0``/``off`` disables the cache), else
-``~/.cache/ovow/recon``. Entries are never evicted automatically; delete the folder to
+Location: ``$OVOW_CACHE/recon`` if ``OVOW_CACHE`` is set (``0``/``off`` disables this
+cache), else ``~/.cache/ovow/recon`` (the hull cache of the exporters sits beside it). Entries are never evicted automatically; delete the folder to
 reclaim the space.
 """
 
@@ -36,7 +36,7 @@ def cache_root(override: str | os.PathLike | None = None) -> Path | None:
         return Path(override)
     env = os.environ.get("OVOW_CACHE")
     if env is not None:
-        return None if env.strip().lower() in _OFF else Path(env)
+        return None if env.strip().lower() in _OFF else Path(env) / "recon"
     return Path.home() / ".cache" / "ovow" / "recon"
 
 

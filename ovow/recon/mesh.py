@@ -57,6 +57,7 @@ class MeshConfig:
     symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
+    support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
     pad_fraction: float = 0.6  #: grid margin around the observed points, fraction of the extent (hidden depth)
     min_points: int = 30  #: fewest valid masked depth pixels at the anchor to attempt a mesh
 
@@ -72,7 +73,9 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     camera : :class:`Camera` with ``len(seq)`` frames (K and world-to-camera per frame)
     masks : (T, H, W) bool, this instance's pixels per frame (all False where unseen)
     anchor : frame index of the anchor view (the largest mask)
-    support : the plane the object rests on, in world; the unseen underside is filled down to it
+    support : the plane the object rests on, in world; the unseen underside is filled down to it.
+        None: looked for in the depth around the anchor mask (see ``_local_support``); when none is
+        found, nothing is filled below what the views bound
     poses_world : (T, 4, 4) object-to-world motion when already known (rigid movers are fused in
         their own frame); None: only frames where the object did not move relative to the anchor
     config : :class:`MeshConfig`
@@ -86,6 +89,7 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     # ref = the frame we fuse in: world for static objects, the object's own frame for movers
     E = camera.world_to_camera
     ref_to_cam = E.copy() if poses_world is None else E @ np.asarray(poses_world, np.float64)
+    seq = _FrameCache(seq)  # each view is read by several steps: decode it once
     frame0 = seq[anchor]
     K0 = camera.K[anchor]
     pts_cam, _ = backproject(frame0.depth, K0, masks[anchor])
@@ -96,6 +100,8 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
         )
     anchor_pts = transform(pts_cam, invert_se3(ref_to_cam[anchor]))
     ref_to_world = np.eye(4) if poses_world is None else np.asarray(poses_world[anchor], np.float64)
+    if support is None:
+        support = _local_support(frame0.depth, masks[anchor], K0, camera.camera_to_world(anchor), config)
     up, plane_d = _support_in_ref(support, ref_to_cam[anchor], ref_to_world)
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
@@ -113,6 +119,19 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
 
 
 # --------------------------------------------------------------------------- inputs and views
+
+
+class _FrameCache:
+    """``seq[t]`` that reads each frame once (image decoding would otherwise dominate)."""
+
+    def __init__(self, seq):
+        self._seq, self._frames = seq, {}
+
+    def __getitem__(self, t: int):
+        t = int(t)
+        if t not in self._frames:
+            self._frames[t] = self._seq[t]
+        return self._frames[t]
 
 
 def _check_inputs(seq, camera: Camera, masks, anchor: int, poses_world) -> np.ndarray:
@@ -143,6 +162,41 @@ def _support_in_ref(support: Ground | None, ref_to_cam_anchor: np.ndarray, ref_t
     R, t = ref_to_world[:3, :3], ref_to_world[:3, 3]
     n_ref = R.T @ support.normal
     return n_ref, float(support.offset + support.normal @ t)
+
+
+def _local_support(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
+                   config: MeshConfig) -> Ground | None:
+    """The plane the object stands on, found in the depth just around its anchor mask (world frame).
+
+    RANSAC (Open3D) on the pixels of a ring around the mask; accepted when the plane faces the
+    camera's "up" (image -Y), the object lies above it and its lowest points touch it.
+    None when no such plane is seen (then nothing is filled below the object).
+    """
+    cv2 = require("cv2", "support search in the mesh stage", "opencv-python-headless")
+    o3d = require("open3d", "support search in the mesh stage")
+    m = mask.astype(np.uint8)
+    r = max(4, int(config.support_ring * np.sqrt(m.sum())))
+    ring = (cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0) & ~mask
+    pts, _ = backproject(depth, K, ring)
+    obj, _ = backproject(depth, K, mask)
+    if len(pts) < 50:
+        return None
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    o3d.utility.random.seed(0)
+    extent = float(np.max(np.ptp(obj, axis=0)))
+    tol = max(0.002, 0.02 * extent)
+    plane, inliers = cloud.segment_plane(tol, 3, 200)
+    n, d = np.asarray(plane[:3], np.float64), float(plane[3])
+    if n @ [0.0, -1.0, 0.0] < 0:  # point the normal up (towards image -Y)
+        n, d = -n, -d
+    height = obj @ n + d
+    if (len(inliers) < 0.3 * len(pts) or n @ [0.0, -1.0, 0.0] < 0.3
+            or np.mean(height < -tol) > 0.05 or np.percentile(height, 2) > 0.1 * extent + tol):
+        return None
+    # camera frame -> world
+    R, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    n_w = R @ n
+    return Ground(n_w, d - n_w @ t)
 
 
 def _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config: MeshConfig) -> list[int]:

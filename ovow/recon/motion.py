@@ -3,9 +3,11 @@
 The paper asks a VLM for the class; here it is measured from the registered motion, which
 is what the class means physically:
 
-- **static**: the world-frame pose (camera motion already compensated, eq. 9) stays
-  within ``tau_translation`` and ``tau_rotation`` of the anchor pose on (almost) every
-  frame where the object was tracked;
+- **static**: the object's surface, placed by the world-frame pose of each frame (camera
+  motion already compensated, eq. 9), stays within ``tau_translation`` of where the anchor
+  pose puts it on (almost) every tracked frame. Measuring the *surface* rather than the
+  pose's angle matters: a ball or a can "turns" freely about its axis under ICP without
+  anything visible moving;
 - **deformable**: the object moves but the rigid fit does not explain its points: the
   tracker's residual stays above ``tau_rmse`` on a large share of the tracked frames;
 - **rigid**: otherwise.
@@ -54,6 +56,7 @@ def measure_motion(
     anchor: int = 0,
     fitness: np.ndarray | None = None,
     extent: float = 0.0,
+    vertices: np.ndarray | None = None,
     config: MotionConfig = MotionConfig(),
 ) -> MotionEvidence:
     """Measure one instance's motion from its tracked world poses and classify it.
@@ -65,6 +68,8 @@ def measure_motion(
     anchor : frame whose pose is the reference (the largest-mask frame)
     fitness : (T,) in [0, 1], share of observed points explained per frame; None = all frames count
     extent : metres, the object's size (bounding-box diagonal); scales the translation threshold
+    vertices : (V, 3) object-frame mesh vertices; when given, "moving" means the posed surface
+        moves (symmetric objects spinning in place count as static); else pose translation/rotation
 
     Returns
     -------
@@ -89,7 +94,10 @@ def measure_motion(
     residual = rmse[used & np.isfinite(rmse)]
     median_rmse = float(np.median(residual)) if residual.size else 0.0
     tau_t = max(config.tau_translation, config.tau_translation_rel * extent)
-    moving = translation > tau_t or rotation > config.tau_rotation_deg
+    if vertices is not None and len(vertices) >= 4:
+        moving = _surface_shift(np.asarray(vertices, np.float64), rel, config) > tau_t
+    else:
+        moving = translation > tau_t or rotation > config.tau_rotation_deg
     if not moving:
         motion = Motion.STATIC
     elif residual.size and np.mean(residual > config.tau_rmse) >= config.deformable_share:
@@ -99,6 +107,19 @@ def measure_motion(
     return MotionEvidence(motion, translation, rotation, median_rmse, int(used.sum()))
 
 
+def _surface_shift(vertices: np.ndarray, rel: np.ndarray, config: MotionConfig) -> float:
+    """Robust distance (m) between the surface posed at each frame and at the anchor.
+
+    rel : (N, 4, 4) anchor-to-frame motions in the object frame.
+    """
+    from scipy.spatial import cKDTree
+
+    sample = vertices[np.random.default_rng(0).choice(len(vertices), min(400, len(vertices)), replace=False)]
+    tree = cKDTree(vertices)
+    shifts = [np.median(tree.query(sample @ R.T + t)[0]) for R, t in zip(rel[:, :3, :3], rel[:, :3, 3])]
+    return float(np.percentile(shifts, config.percentile))
+
+
 def classify_motion(
     poses: np.ndarray,
     rmse: np.ndarray,
@@ -106,7 +127,9 @@ def classify_motion(
     anchor: int = 0,
     fitness: np.ndarray | None = None,
     extent: float = 0.0,
+    vertices: np.ndarray | None = None,
     config: MotionConfig = MotionConfig(),
 ) -> Motion:
     """The motion class alone; see :func:`measure_motion` for the parameters and the evidence."""
-    return measure_motion(poses, rmse, anchor=anchor, fitness=fitness, extent=extent, config=config).motion
+    return measure_motion(poses, rmse, anchor=anchor, fitness=fitness, extent=extent, vertices=vertices,
+                          config=config).motion

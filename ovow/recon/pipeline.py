@@ -61,7 +61,7 @@ class ReconConfig:
     assemble: bool = True  #: hand the scene to physics assembly (stage 4)
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
     cache: bool = True  #: look up / store results in the stage-output cache
-    cache_dir: str | None = None  #: cache folder; None = $OVOW_CACHE or ~/.cache/ovow/recon
+    cache_dir: str | None = None  #: cache folder; None = $OVOW_CACHE/recon or ~/.cache/ovow/recon
 
     def backend_names(self) -> dict[str, str]:
         names = default_backends()
@@ -257,7 +257,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, pose_anchor, config=config.track)
     extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     evidence = timed("motion", measure_motion, result.poses, result.rmse, anchor=anchor, fitness=result.fitness,
-                     extent=extent, config=config.motion)
+                     extent=extent, vertices=mesh.vertices, config=config.motion)
     motion = evidence.motion
     vertices = None
     poses = result.poses
@@ -430,7 +430,7 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
         for tr in dec.tracks:
             background &= ~tr.masks
         try:
-            lighting = fns["lighting"](seq, camera, background)
+            lighting = fns["lighting"](seq, camera, background, up=None if support is None else support.normal)
         except OvowError as exc:
             warnings.append(f"lighting: {exc}; default lighting used")
             lighting = Lighting()

@@ -40,7 +40,7 @@ class SegmentConfig:
 
     tau_area: int = 200  #: paper tau_area: px; instances whose largest mask is smaller are dropped
     n_key: int = 3  #: paper N_key: keyframes (uniform over the video) used to find the support plane
-    stride: int = 0  #: pixel subsampling for segmentation; 0 = automatic (about 240 px on the short side)
+    stride: int = 0  #: pixel subsampling for segmentation; 0 = automatic (about 200 px on the short side)
     max_planes: int = 3  #: planes looked for (support, floor, wall)
     min_plane_share: float = 0.08  #: a plane must hold this share of the keyframe points
     plane_voxel: float = 0.01  #: m, voxel size of the cloud given to RANSAC
@@ -94,20 +94,30 @@ class Track:
 
 @dataclass(frozen=True)
 class Plane:
-    """A plane ``normal . x + offset = 0`` in world, normal towards the camera, with its extent."""
+    """A plane ``normal . x + offset = 0`` in world, normal towards the camera, with its extent.
+
+    The extent (a convex hull in the plane's (u, v) coordinates, grown by a margin) is kept
+    as a raster of ``cell``-sized cells: testing a pixel is then one lookup, not one
+    half-plane test per hull edge.
+    """
 
     normal: np.ndarray  #: (3,)
     offset: float
-    hull: np.ndarray  #: (F, 3) half-planes ``a u + b v + c <= 0`` in the plane's (u, v) coordinates
     basis: np.ndarray  #: (2, 3) in-plane axes
+    origin: np.ndarray  #: (2,) (u, v) of the raster's first cell
+    cell: float  #: m, raster cell size
+    extent: np.ndarray  #: (nu, nv) bool, True inside the (grown) hull
     inliers: int
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         return points @ self.normal + self.offset
 
-    def inside(self, points: np.ndarray, margin: float) -> np.ndarray:
-        uv = points @ self.basis.T
-        return (uv @ self.hull[:, :2].T + self.hull[:, 2] <= margin).all(axis=1)
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        ij = np.floor((points @ self.basis.T - self.origin) / self.cell).astype(np.int64)
+        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < self.extent.shape[0]) & (ij[:, 1] < self.extent.shape[1])
+        out = np.zeros(len(points), bool)
+        out[ok] = self.extent[ij[ok, 0], ij[ok, 1]]
+        return out
 
     def ground(self) -> Ground:
         return Ground(self.normal, self.offset)
@@ -140,6 +150,11 @@ def _to_world(points: np.ndarray, camera: Camera, t: int) -> np.ndarray:
     return points @ c2w[:3, :3].T + c2w[:3, 3]
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis (much faster than ``(a * b).sum(-1)`` for 3-vectors)."""
+    return np.einsum("...i,...i->...", a, b)
+
+
 def _normals(cam_pts: np.ndarray, valid: np.ndarray, k: int, edges: np.ndarray) -> np.ndarray:
     """(h, w, 3) unit normals from central differences over +-k pixels, facing the camera.
 
@@ -156,11 +171,11 @@ def _normals(cam_pts: np.ndarray, valid: np.ndarray, k: int, edges: np.ndarray) 
     du[:, k:-k] = p[:, 2 * k:] - p[:, : -2 * k]
     dv[k:-k] = p[2 * k:] - p[: -2 * k]
     n = np.cross(du, dv)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    norm = np.sqrt(_dot(n, n))[..., None]
     n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
-    n[(n * p).sum(axis=-1) > 0] *= -1.0  # towards the camera
+    n[_dot(n, p) > 0] *= -1.0  # towards the camera
     n = cv2.GaussianBlur(n.astype(np.float32), (0, 0), 1.0).astype(np.float64)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    norm = np.sqrt(_dot(n, n))[..., None]
     n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
     # differences across a silhouette mix two surfaces: no normal within k pixels of a depth jump
     ok = valid & ~cv2.dilate(edges.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
@@ -179,10 +194,10 @@ def _crease(cam_pts: np.ndarray, normals: np.ndarray, k: int, cos_tol: float, mi
         b[axis] = slice(2 * k, None)
         na, nb = normals[tuple(a)], normals[tuple(b)]
         d = cam_pts[tuple(b)] - cam_pts[tuple(a)]
-        dn = np.linalg.norm(d, axis=-1)
-        both = (np.abs(na).sum(-1) > 0) & (np.abs(nb).sum(-1) > 0) & (dn > 1e-9)
-        concave = ((nb - na) * d).sum(-1) < 0
-        bent = (na * nb).sum(-1) < cos_tol
+        dn = _dot(d, d)
+        both = (na[..., 2] != 0) & (nb[..., 2] != 0) & (dn > 1e-18)
+        concave = _dot(nb - na, d) < 0
+        bent = _dot(na, nb) < cos_tol
         hit = both & concave & bent
         mid = [slice(None)] * 2
         mid[axis] = slice(k, -k)
@@ -274,10 +289,18 @@ def _plane_extent(n: np.ndarray, d: float, masks_pts: list[tuple[np.ndarray, np.
     if len(uv) < 3:
         return None
     try:
-        hull = ConvexHull(uv)
+        hull = uv[ConvexHull(uv).vertices]
     except (QhullError, ValueError):
         return None
-    return Plane(n, d, hull.equations, basis, len(uv))
+    cell = cfg.plane_voxel / 2
+    pad = cfg.hull_margin + cell
+    origin = hull.min(axis=0) - pad
+    shape = np.ceil((hull.max(axis=0) + pad - origin) / cell).astype(int) + 1
+    extent = np.zeros((shape[1], shape[0]), np.uint8)  # rows = v, cols = u for OpenCV
+    cv2.fillConvexPoly(extent, np.round((hull - origin) / cell).astype(np.int32), 1)
+    grow = int(np.ceil(cfg.hull_margin / cell))
+    extent = cv2.dilate(extent, np.ones((2 * grow + 1,) * 2, np.uint8)).T.astype(bool)
+    return Plane(n, d, basis, origin, cell, extent, len(uv))
 
 
 def find_planes(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], camera: Camera, keys: list[int],
@@ -315,10 +338,10 @@ def _object_pixels(world: np.ndarray, valid: np.ndarray, depth: np.ndarray, plan
     keep = valid.reshape(-1).copy()
     for plane in planes:
         dist = plane.distance(flat)
-        inside = plane.inside(flat, cfg.hull_margin)
+        inside = plane.inside(flat)
         keep &= ~(inside & (dist < tol))  # on the plane or under it (table legs, floor under the table)
     h = support.distance(flat)
-    keep &= (h < cfg.max_height) & support.inside(flat, cfg.hull_margin)
+    keep &= (h < cfg.max_height) & support.inside(flat)
     return keep.reshape(valid.shape)
 
 
@@ -383,10 +406,12 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     lab = _lab(color)
     out = np.zeros(obj.shape, np.int32)
     n_out = 0
+    boxes = ndimage.find_objects(core)
     for i in np.flatnonzero(~small):
-        for part in _split_by_colour(core == i, lab, cam_pts, normals, cfg, ndimage):
+        sl = _grow_box(boxes[i - 1], 3, obj.shape)
+        for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], cfg, ndimage):
             n_out += 1
-            out[part] = n_out
+            out[sl][part] = n_out
     if n_out == 0:
         return out
     # pixels on cuts and small specks join the nearest component when depth agrees
@@ -399,6 +424,11 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     return _merge_and_ground(out, support.distance(world.reshape(-1, 3)).reshape(depth.shape), cfg, ndimage)
 
 
+def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """A ``find_objects`` box grown by ``r`` pixels, clipped to the image."""
+    return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
+
+
 def _merge_and_ground(labels: np.ndarray, height: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
     """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
 
@@ -408,19 +438,21 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, cfg: SegmentConfig
     touch the support nor touch (through others) one that does float: background (a chair
     back behind the table).
     """
-    ids = [i for i in range(1, labels.max() + 1)]
-    if not ids:
+    boxes = ndimage.find_objects(labels)
+    if not boxes:
         return labels
-    stats = {}
-    for i in ids:
-        h = height[labels == i]
-        if h.size:
-            stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
-    ring = np.ones((2 * cfg.normal_window + 5,) * 2, bool)  # reaches across the cut lines
-    adjacent: dict[int, set[int]] = {i: set() for i in stats}
-    for i in stats:
-        grown = ndimage.binary_dilation(labels == i, structure=ring)
-        adjacent[i] = {int(j) for j in np.unique(labels[grown]) if j and j != i and j in stats}
+    r = cfg.normal_window + 2  # reaches across the cut lines between two parts
+    ring = np.ones((2 * r + 1,) * 2, bool)
+    stats, adjacent = {}, {}
+    for i, box in enumerate(boxes, 1):
+        if box is None:
+            continue
+        sl = _grow_box(box, r, labels.shape)
+        own = labels[sl] == i
+        h = height[sl][own]
+        stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
+        grown = ndimage.binary_dilation(own, structure=ring)
+        adjacent[i] = {int(j) for j in np.unique(labels[sl][grown]) if j and j != i}
     parent = {i: i for i in stats}
 
     def root(i):
@@ -508,8 +540,17 @@ class _Tracker:
                 self.frames.append({t: mask})
 
 
-def _upsample(mask: np.ndarray, stride: int, H: int, W: int) -> np.ndarray:
-    return np.repeat(np.repeat(mask, stride, axis=0), stride, axis=1)[:H, :W]
+def _upsample(mask: np.ndarray, stride: int, depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
+    """Full-resolution mask from a subsampled one, keeping only pixels whose depth agrees with it.
+
+    Nearest-neighbour upsampling alone gives the pixels just outside an object's silhouette
+    the object's label; their depth is the background's, metres behind, and would wreck the
+    object's extent.
+    """
+    H, W = depth.shape
+    up = np.repeat(np.repeat(mask, stride, axis=0), stride, axis=1)[:H, :W]
+    coarse = np.repeat(np.repeat(depth[::stride, ::stride], stride, axis=0), stride, axis=1)[:H, :W]
+    return up & (depth > 0) & (np.abs(depth - coarse) < cfg.jump + cfg.jump_rel * coarse)
 
 
 def _name_tracks(seq, camera: Camera, masks_list: list[np.ndarray], up: np.ndarray, labeller: Callable
@@ -553,7 +594,7 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     labeller = labeller or describe
     cfg = config
     T, H, W = len(seq), seq.height, seq.width
-    s = cfg.stride or auto_stride(W, H, 240)
+    s = cfg.stride or auto_stride(W, H, 200)
     Ks = scaled_intrinsics(np.asarray(seq.K, np.float64), s)
     keys = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(cfg.n_key, T))})
 
@@ -583,7 +624,7 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     for j, frames in enumerate(tracker.frames):
         masks = np.zeros((T, H, W), bool)
         for t, m in frames.items():
-            masks[t] = _upsample(m, s, H, W)
+            masks[t] = _upsample(m, s, seq[t].depth, cfg)
         area = int(masks.reshape(T, -1).sum(1).max())
         if area < cfg.tau_area:
             dropped.append(f"candidate {j}: largest mask {area} px < tau_area {cfg.tau_area}")

@@ -20,18 +20,26 @@ def intrinsics(size: int, fov_deg: float) -> np.ndarray:
     return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
 
 
-def occluding_azimuth(positions: np.ndarray, heights: np.ndarray, rng: np.random.Generator) -> float:
-    """Azimuth (rad) looking along the closest pair of objects, the taller in front, so one hides part of the other.
+def occluding_azimuth(positions: np.ndarray, heights: np.ndarray, radii: np.ndarray, elevation: float,
+                      rng: np.random.Generator) -> float:
+    """Azimuth (rad) looking across the pair of objects where the front one hides most of the one behind.
 
-    positions : (N, 2) ground positions, metres; heights : (N,) object heights, metres
+    Seen from elevation ``el``, an object of height h hides the ground up to ``h / tan(el)``
+    behind it; the pair whose gap is shortest relative to that reach is chosen, the taller
+    in front.
+
+    positions : (N, 2) ground positions, metres; heights, radii : (N,) heights and footprint radii, metres
     """
     if len(positions) < 2:
         return float(rng.uniform(0, 2 * np.pi))
-    d = np.linalg.norm(positions[:, None] - positions[None], axis=-1) + np.diag(np.full(len(positions), np.inf))
-    i, j = np.unravel_index(np.argmin(d), d.shape)
+    gap = np.linalg.norm(positions[:, None] - positions[None], axis=-1) - radii[:, None] - radii[None]
+    reach = np.maximum(heights[:, None], heights[None]) / np.tan(np.radians(elevation))
+    score = reach - gap
+    np.fill_diagonal(score, -np.inf)
+    i, j = np.unravel_index(np.argmax(score), score.shape)
     front, back = (i, j) if heights[i] >= heights[j] else (j, i)
     u = positions[front] - positions[back]
-    return float(np.arctan2(u[1], u[0]) + rng.uniform(-0.25, 0.25))
+    return float(np.arctan2(u[1], u[0]) + rng.uniform(-0.15, 0.15))
 
 
 def orbit(points: np.ndarray, *, n_frames: int, size: int, fov: float, elevation: float, azimuth: float,

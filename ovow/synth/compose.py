@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from ovow.errors import SimulationError
+from ovow.errors import InputError, SimulationError
 from ovow.progress import stage
 from ovow.scene import Ground, Instance, Lighting, Mesh, Motion, Scene
 from ovow.synth import assets as lib
@@ -60,13 +60,19 @@ def compose(config: SynthConfig) -> Scene:
     colours = [str(c) for c in rng.permutation(sorted(lib.COLORS))]
     setup = None
     if config.motion == "deformable":
-        from ovow.synth.deform import build_setup
+        from ovow.synth.deform import N_PARTS, build_setup
 
-        kind = config.deformable or str(rng.choice(DEFORMABLES))
+        fits = [k for k in DEFORMABLES if 1 + N_PARTS[k] <= n]
+        kind = config.deformable or str(rng.choice(fits))
+        if 1 + N_PARTS[kind] > n:
+            raise InputError(
+                f"the {kind} set-up has {1 + N_PARTS[kind]} objects (the soft {kind} and what deforms it) but the scene "
+                f"may hold {n}; ask for more objects (--objects {1 + N_PARTS[kind]}-5) or another deformable"
+            )
         setup = build_setup(kind, rng, T)
     n_library = n - (0 if setup is None else 1 + len(setup.parts))
     with stage("synth: compose and settle"):
-        assets = _draw_assets(max(n_library, 0), config, rng, colours) if n_library > 0 else []
+        assets = _draw_assets(n_library, config, rng, colours) if n_library else []
         reserved = None if setup is None else (0.0, 0.0, setup.radius)
         layout = place(assets, config.layout, rng, touch_gap=config.touch_gap, margin=config.spread_margin, reserved=reserved) if assets else None
         assets = layout.assets if layout else []
@@ -83,17 +89,17 @@ def compose(config: SynthConfig) -> Scene:
     instances = [
         _instance(i, a.noun, a.mesh, a.rgba, tracks[i], motions[i], config, a.description) for i, a in enumerate(assets)
     ]
-    for i, kind in list(meta["trajectories"].items()):
-        meta["trajectories"][instances[i].label] = meta["trajectories"].pop(i)
+    meta["trajectories"] = {instances[i].label: kind for i, kind in meta["trajectories"].items()}
     if layout:
         meta["support"] = {instances[top].label: instances[base].label for top, base in layout.support.items()}
     if setup is not None:
         instances += _deformable(setup, instances, config, colours, meta)
-    scene_points, positions, heights = _extent(instances)
+    scene_points, positions, heights, radii = _extent(instances)
+    # soft set-ups deform along X: look from the -Y side so the squash, bend or push is in view
+    azimuth = occluding_azimuth(positions, heights, radii, config.elevation, rng) if setup is None else -np.pi / 2 + rng.uniform(-0.4, 0.4)
     camera = orbit(
-        scene_points, n_frames=T, size=config.size, fov=config.fov, elevation=config.elevation,
-        azimuth=occluding_azimuth(positions, heights, rng), arc_degrees=config.arc_degrees if config.camera == "arc" else 0.0,
-        distance=config.distance,
+        scene_points, n_frames=T, size=config.size, fov=config.fov, elevation=config.elevation, azimuth=azimuth,
+        arc_degrees=config.arc_degrees if config.camera == "arc" else 0.0, distance=config.distance,
     )
     meta.update({
         "source": "ovow.synth", "seed": config.seed, "motion": config.motion, "layout": config.layout,
@@ -148,15 +154,17 @@ def _deformable(setup, statics: list[Instance], config: SynthConfig, colours: li
     return out
 
 
-def _extent(instances: list[Instance]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points of all objects over all frames (subsampled), plus ground positions (N, 2) and heights (N,)."""
-    points, positions, heights = [], [], []
+def _extent(instances: list[Instance]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World points of all objects over all frames (subsampled); ground positions (N, 2), heights and radii (N,) at frame 0."""
+    points, positions, heights, radii = [], [], [], []
     for inst in instances:
         frames = range(0, inst.n_frames, max(1, inst.n_frames // 12))
         world = np.concatenate([inst.world_vertices(t) for t in frames])
         points.append(world)
         positions.append(inst.poses[0][:2, 3])
-        heights.append(float(np.ptp(inst.world_vertices(0)[:, 2])))
+        first = inst.world_vertices(0)
+        heights.append(float(first[:, 2].max()))
+        radii.append(float(np.linalg.norm(first[:, :2] - inst.poses[0][:2, 3], axis=1).max()))
     if not points:
         raise SimulationError("the scene has no objects; ask for at least one")
-    return np.concatenate(points), np.array(positions), np.array(heights)
+    return np.concatenate(points), np.array(positions), np.array(heights), np.array(radii)

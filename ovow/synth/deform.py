@@ -19,13 +19,15 @@ import numpy as np
 
 from ovow.errors import SimulationError
 from ovow.scene import Instance, Mesh, Motion, edges_watertight, make_pose
-from ovow.synth.sim import SOLREF, _mujoco, add_ground, add_mesh_body
+from ovow.synth.sim import SOLREF, _mujoco, add_ground, add_mesh_body, compile_spec
 
 #: soft material: Young's modulus (Pa) and Poisson ratio, a foam-like solid
 YOUNG = {"ball": 3e4, "slab": 1e4, "sponge": 2e4}
 POISSON = 0.3
 #: simulated time (s) the soft object rests before recording starts (not for the slab: its drop is the motion)
 PRE_ROLL = 0.3
+#: rigid parts each set-up adds to the scene (ball: plate; slab: block; sponge: wall and pusher)
+N_PARTS = {"ball": 1, "slab": 1, "sponge": 2}
 
 
 @dataclass
@@ -85,8 +87,8 @@ def _poses(track: np.ndarray) -> np.ndarray:
 
 def build_setup(kind: str, rng: np.random.Generator, n_frames: int) -> Setup:
     """Geometry and kinematics of one deformable set-up (``ball`` | ``slab`` | ``sponge``)."""
-    from scipy.spatial import Delaunay
     import trimesh
+    from scipy.spatial import Delaunay
 
     if kind == "ball":
         # a ball squashed to ~60 % of its height by a plate that comes down and lifts again
@@ -170,7 +172,7 @@ def simulate(setup: Setup, statics: list[tuple[object, np.ndarray]], *, n_frames
                       density=density, friction=friction)
         if part.moving:
             mocap.append(part)
-    model = spec.compile()
+    model = compile_spec(spec, f"{setup.kind} soft-body model")
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     start = model.flex_elemdataadr[0]

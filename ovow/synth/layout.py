@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ovow.errors import SimulationError
+from ovow.errors import InputError, SimulationError
 from ovow.scene import make_pose
 from ovow.synth.assets import Asset
 from ovow.synth.sim import HullDistance
@@ -88,6 +88,11 @@ def place(assets: list[Asset], layout: str, rng: np.random.Generator, *, touch_g
     support: dict[int, int] = {}
     want_stack = layout == "stacked" or (layout == "clutter" and rng.random() < 0.5)
     pair = _stack_pair(assets) if want_stack else None
+    if layout == "stacked" and pair is None:
+        raise InputError(
+            "a stacked layout needs at least two objects, one of them flat-topped (a box, book or can from the "
+            "built-in library; user meshes are never used as supports); use more objects or another layout"
+        )
     if pair is not None:
         top, base = pair
         assets[top] = _fit_on(assets[top], assets[base])
@@ -111,13 +116,17 @@ def _spread(assets, order, poses, rng, margin, reserved) -> None:
     radius = 1.3 * np.sqrt(sum((footprint(assets[i]) + margin) ** 2 for i in order))
     if reserved is not None:
         radius += reserved[2] + margin
-    for i in order:
+    for k, i in enumerate(order):
         r = footprint(assets[i])
         for attempt in range(10 * TRIES):
             if attempt and attempt % TRIES == 0:
                 radius *= 1.2
             rho, phi = radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
             xy = np.array([rho * np.cos(phi), rho * np.sin(phi)])
+            if k == 1 and attempt < TRIES:
+                # the second object just beyond the first: a pair the camera can look across (partial occlusion)
+                first = discs[-1]
+                xy = np.asarray(first[:2]) + (first[2] + r + margin * rng.uniform(1.0, 1.5)) * np.array([np.cos(phi), np.sin(phi)])
             if all(np.hypot(*(xy - d[:2])) >= r + d[2] + margin for d in discs):
                 break
         else:  # pragma: no cover - the disc grows without bound, so this needs absurd inputs

@@ -11,7 +11,8 @@ Output (the RGB-D layout of DESIGN.md, plus the ground truth)::
 
 Static and rigid instances are mesh geoms on mocap bodies moved to ``poses[t]``;
 deformable ones are surface flexes (dim 2) whose vertices are set to the frame's world
-vertices, so what is drawn is exactly the ground-truth geometry.
+vertices, so what is drawn is exactly the ground-truth geometry. Each instance is drawn
+in one colour (the mean of its vertex colours); texture images are not drawn.
 
 Speed: shadows and multisampling are off by default (``<quality shadowsize="0"
 offsamples="0"/>``, 3-5x faster on software GL). The cost in realism: no cast shadows,
@@ -33,7 +34,7 @@ from ovow.errors import OvowError
 from ovow.io.atomic import atomic_dir
 from ovow.progress import progress
 from ovow.scene import Motion, Scene
-from ovow.synth.sim import quat_wxyz
+from ovow.synth.sim import compile_spec, quat_wxyz
 
 #: metres per depth unit in depth/*.png
 DEPTH_SCALE = 0.001
@@ -114,13 +115,13 @@ def build_model(scene: Scene, *, shadows: bool = False, multisample: bool = Fals
             body.add_geom(name=f"i{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"i{k}", rgba=_colour(inst),
                           contype=0, conaffinity=0)
             geom_owner[f"i{k}"] = k
-    model = spec.compile()
+    model = compile_spec(spec, "render model")
     geom_lut = np.zeros(model.ngeom + 1, np.int32)
     for name, k in geom_owner.items():
         geom_lut[model.geom(name).id] = k + 1
     flex_lut = np.zeros(model.nflex + 1, np.int32)
     for name, k in flex_owner.items():
-        flex_lut[model.flex(name).id] = k + 1
+        flex_lut[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, name)] = k + 1
     return model, geom_lut, flex_lut
 
 
@@ -143,7 +144,7 @@ class _FramePoser:
         self.flex = {}
         for k, inst in enumerate(scene.instances):
             if inst.motion == Motion.DEFORMABLE:
-                fid = model.flex(f"i{k}").id
+                fid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"i{k}")
                 start = model.flex_vertadr[fid]
                 self.flex[k] = slice(start, start + model.flex_vertnum[fid])
 
@@ -164,31 +165,93 @@ class _FramePoser:
         self.mujoco.mj_camlight(m, d)
 
 
+class _Offscreen:
+    """MuJoCo's offscreen pipeline with two passes per frame instead of the ``mujoco.Renderer``'s three.
+
+    Pass 1 draws colour; pass 2 draws segment ids and reads the depth buffer with them
+    (segment rendering is also how ``mujoco.Renderer`` gets its most accurate depth).
+    The scene is updated once per frame for both passes.
+    """
+
+    def __init__(self, model, width: int, height: int):
+        mujoco = import_mujoco(render=True)
+        self.mujoco, self.model = mujoco, model
+        try:
+            self.gl = mujoco.GLContext(width, height)
+            self.gl.make_current()
+            self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        except Exception:  # GL platform errors come as several types; make_renderer words them with the fix
+            make_renderer(model, height, width).close()
+            raise
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self.context)
+        self.context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self.scene = mujoco.MjvScene(model, maxgeom=1000)
+        self.option = mujoco.MjvOption()
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self.camera.fixedcamid = 0
+        self.rect = mujoco.MjrRect(0, 0, width, height)
+        self.rgb = np.empty((height, width, 3), np.uint8)
+        self.ids = np.empty((height, width, 3), np.uint8)
+        self.zbuf = np.empty((height, width), np.float32)
+
+    def frame(self, data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """rgb (H, W, 3) uint8, depth (H, W) float32 metres, segment ids (H, W) (0 = none), objtype, objid per segment."""
+        mujoco, scene = self.mujoco, self.scene
+        mujoco.mjv_updateScene(self.model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value, scene)
+        mujoco.mjr_render(self.rect, scene, self.context)
+        mujoco.mjr_readPixels(self.rgb, None, self.rect, self.context)
+        segment, idcolor = mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR
+        scene.flags[segment] = scene.flags[idcolor] = True
+        try:
+            mujoco.mjr_render(self.rect, scene, self.context)
+            mujoco.mjr_readPixels(self.ids, self.zbuf, self.rect, self.context)
+        finally:
+            scene.flags[segment] = scene.flags[idcolor] = False
+        ids = self.ids.astype(np.int64)
+        segid = ids[..., 0] + ids[..., 1] * 256 + ids[..., 2] * 65536
+        n = scene.ngeom
+        objtype = np.full(n + 1, -1, np.int64)
+        objid = np.full(n + 1, -1, np.int64)
+        for g in scene.geoms[:n]:
+            if g.segid != -1:
+                objtype[g.segid + 1], objid[g.segid + 1] = g.objtype, g.objid
+        return np.flipud(self.rgb).copy(), np.flipud(self._metric(self.zbuf)), np.flipud(segid), objtype, objid
+
+    def _metric(self, zbuf: np.ndarray) -> np.ndarray:
+        """Reverse-Z depth buffer -> metres along the optical axis (the formula of ``mujoco.Renderer``)."""
+        extent = self.model.stat.extent
+        near = np.float32(self.model.vis.map.znear * extent)
+        far = np.float32(self.model.vis.map.zfar * extent)
+        c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        return (d / (zbuf.astype(np.float64) + c)).astype(np.float32)
+
+    def close(self) -> None:
+        self.context.free()
+        self.gl.free()
+
+
 def render_frames(scene: Scene, *, shadows: bool = False, multisample: bool = False):
     """Yield ``(t, rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = nothing), mask (H, W) int32)`` per frame."""
     model, geom_lut, flex_lut = build_model(scene, shadows=shadows, multisample=multisample)
     poser = _FramePoser(scene, model)
-    renderer = make_renderer(model, scene.camera.height, scene.camera.width)
+    camera = _Offscreen(model, scene.camera.width, scene.camera.height)
     try:
         for t in range(scene.n_frames):
             poser.pose(t)
-            renderer.update_scene(poser.data, camera=0)
-            rgb = renderer.render().copy()
-            renderer.enable_depth_rendering()
-            renderer.update_scene(poser.data, camera=0)
-            depth = renderer.render().copy()
-            renderer.disable_depth_rendering()
-            renderer.enable_segmentation_rendering()
-            renderer.update_scene(poser.data, camera=0)
-            seg = renderer.render()
-            renderer.disable_segmentation_rendering()
+            rgb, depth, segid, objtype, objid = camera.frame(poser.data)
             depth[depth >= 0.999 * ZFAR] = 0.0  # the sky: no reading
-            obj, kind = seg[..., 0], seg[..., 1]
-            mask = np.where(kind == _MJOBJ_GEOM, geom_lut[np.clip(obj, 0, len(geom_lut) - 1)], 0)
-            mask = np.where(kind == _MJOBJ_FLEX, flex_lut[np.clip(obj, 0, len(flex_lut) - 1)], mask).astype(np.int32)
+            # segment -> instance id through the geom / flex that drew it
+            owner = np.zeros(len(objtype), np.int32)
+            geoms = objtype == _MJOBJ_GEOM
+            owner[geoms] = geom_lut[objid[geoms]]
+            flexes = objtype == _MJOBJ_FLEX
+            owner[flexes] = flex_lut[objid[flexes]]
+            mask = owner[np.clip(segid, 0, len(owner) - 1)]
             yield t, rgb, depth, mask
     finally:
-        renderer.close()
+        camera.close()
 
 
 def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = False, write_gt: bool = True) -> Path:
@@ -213,7 +276,8 @@ def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = 
     if np.abs(K - K[:1]).max() > 1e-9:
         raise OvowError("an RGB-D folder has one cam_K.txt; render a scene whose intrinsics do not change over frames")
     mask_dtype = np.uint8 if len(scene.instances) < 256 else np.uint16
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast: the benchmark budget is mostly PNG encoding otherwise
+    # fast zlib level and one fixed filter: adaptive filtering doubled the encoding time for ~5 % smaller files
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
     with atomic_dir(out_dir) as tmp:
         for sub in ("rgb", "depth", "masks"):
             (tmp / sub).mkdir()

@@ -41,6 +41,17 @@ def pose_from(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return T
 
 
+def compile_spec(spec, what: str):
+    """``spec.compile()``, with MuJoCo's complaint turned into an error that says what to do."""
+    try:
+        return spec.compile()
+    except ValueError as exc:  # MjSpec reports compile errors as ValueError
+        raise SimulationError(
+            f"MuJoCo could not build the {what}: {exc}. Meshes must be closed solids with outward faces and "
+            "non-zero volume; repair or replace the offending asset"
+        ) from exc
+
+
 def base_spec(timestep: float = 0.002, friction: float = 0.8):
     """An ``MjSpec`` holding a large ground plane at z = 0 (geom ``ground``)."""
     mujoco = _mujoco()
@@ -91,7 +102,7 @@ class HullDistance:
         spec = mujoco.MjSpec()
         for i, mesh in enumerate(meshes):
             add_mesh_body(spec, f"m{i}", mesh, np.eye(4), kind="mocap", density=500.0, friction=0.8)
-        self.model = spec.compile()
+        self.model = compile_spec(spec, "placement model")
         self.data = mujoco.MjData(self.model)
 
     def set_poses(self, poses: dict[int, np.ndarray]) -> None:
@@ -124,7 +135,7 @@ def settle(meshes, poses: list[np.ndarray], *, seconds: float, timestep: float, 
     spec = base_spec(timestep, friction)
     for i, (mesh, pose) in enumerate(zip(meshes, poses)):
         add_mesh_body(spec, f"o{i}", mesh, pose, kind="free", density=density, friction=friction)
-    model = spec.compile()
+    model = compile_spec(spec, "settling model")
     data = mujoco.MjData(model)
     for _ in range(int(round(seconds / timestep))):
         mujoco.mj_step(model, data)

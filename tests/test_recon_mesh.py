@@ -1,0 +1,185 @@
+"""Mesh stage: watertight solids from masked depth, compared with the ground-truth meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ovow.errors import InputError, ReconstructionError
+from ovow.recon.geometry import backproject, render_depth, render_rgbd, sample_surface, transform
+from ovow.recon.mesh import MeshConfig, reconstruct_mesh
+from ovow.scene import Camera, Ground, Mesh, make_pose
+from ovow.synth.toy import look_at, toy_scene
+
+
+def _slab() -> Mesh:
+    import trimesh
+
+    slab = trimesh.creation.box([3.0, 3.0, 0.02])
+    slab.apply_translation([0, 0, -0.01])
+    return Mesh(slab.vertices, slab.faces)
+
+
+def _render(meshes, poses, camera):
+    """RGB-D frames of meshes on a table slab (the slab gives the background a depth)."""
+    T = camera.n_frames
+    poses = np.concatenate([np.asarray(poses), np.repeat(np.eye(4)[None, None], T, axis=1)])
+    return render_rgbd([*meshes, _slab()], poses, camera)
+
+
+def _manifold(mesh: Mesh, pose: np.ndarray):
+    import manifold3d
+
+    v = transform(mesh.vertices, pose).astype(np.float32)
+    return manifold3d.Manifold(manifold3d.Mesh(v, mesh.faces.astype(np.uint32)))
+
+
+def _compare(mesh, pose, gt_mesh, gt_pose) -> tuple[float, float]:
+    """(volume IoU, symmetric mean surface distance in metres) in world."""
+    from scipy.spatial import cKDTree
+
+    a, b = _manifold(mesh, pose), _manifold(gt_mesh, gt_pose)
+    iou = (a ^ b).volume() / (a + b).volume()
+    pa = transform(sample_surface(mesh, 4000)[0], pose)
+    pb = transform(sample_surface(gt_mesh, 4000)[0], gt_pose)
+    chamfer = 0.5 * (cKDTree(pb).query(pa)[0].mean() + cKDTree(pa).query(pb)[0].mean())
+    return iou, chamfer
+
+
+def _masks(seq, k: int) -> np.ndarray:
+    return np.stack([frame.mask == k + 1 for frame in seq])
+
+
+@pytest.fixture(scope="module")
+def single_view():
+    scene = toy_scene(n_frames=1, motion="static", n_objects=3, seed=1, size=200)
+    inst = scene.instances
+    seq = _render([i.mesh for i in inst], np.stack([i.poses for i in inst]), scene.camera)
+    return scene, seq
+
+
+@pytest.mark.parametrize("k", [0, 1])  # box, cylinder
+def test_single_view_mesh_is_watertight_and_close_to_truth(single_view, k):
+    scene, seq = single_view
+    inst = scene.instances[k]
+    mesh, pose = reconstruct_mesh(seq, scene.camera, _masks(seq, k), 0, support=Ground())
+    assert mesh.watertight and mesh.volume > 0
+    assert len(mesh.vertices) <= MeshConfig().max_vertices
+    iou, chamfer = _compare(mesh, pose, inst.mesh, inst.poses[0])
+    # a single oblique view sees under half the surface: the hidden side comes from the completion
+    assert iou > 0.8, iou
+    assert chamfer < 0.004, chamfer
+    # object frame: centred on the bounding box, world axes
+    assert np.allclose(mesh.vertices.min(axis=0), -mesh.vertices.max(axis=0), atol=1e-9)
+    assert np.allclose(pose[:3, :3], np.eye(3))
+
+
+def test_without_completion_the_shadow_wedge_stays(single_view):
+    """The symmetric completion is what removes the unseen wedge behind a box."""
+    scene, seq = single_view
+    inst = scene.instances[0]
+    mesh, pose = reconstruct_mesh(seq, scene.camera, _masks(seq, 0), 0, support=Ground(),
+                                  config=MeshConfig(symmetric_completion=False))
+    assert mesh.watertight
+    assert mesh.volume > 1.15 * inst.mesh.volume
+
+
+def test_vertex_colours_come_from_the_image(single_view):
+    scene, seq = single_view
+    mesh, _ = reconstruct_mesh(seq, scene.camera, _masks(seq, 1), 0, support=Ground())
+    truth = scene.instances[1].mesh.vertex_colors[0, :3].astype(float)
+    assert np.abs(np.median(mesh.vertex_colors[:, :3], axis=0) - truth).max() <= 2
+
+
+def _bowl() -> Mesh:
+    """A hemispherical bowl, 12 cm across, 6 mm wall, opening up, resting on z = 0."""
+    import manifold3d
+
+    outer = manifold3d.Manifold.sphere(0.06, 48)
+    inner = manifold3d.Manifold.sphere(0.054, 48)
+    lower = manifold3d.Manifold.cube([0.2, 0.2, 0.1], True).translate([0, 0, -0.05])
+    m = ((outer - inner) ^ lower).translate([0, 0, 0.06]).to_mesh()
+    v = np.asarray(m.vert_properties)[:, :3]
+    return Mesh(v - [0, 0, 0.03], np.asarray(m.tri_verts))
+
+
+def test_bowl_keeps_its_hollow():
+    bowl = _bowl()
+    pose = make_pose(t=[0, 0, 0.03])
+    K = np.array([[220.0, 0, 99.5], [0, 220.0, 99.5], [0, 0, 1]])
+    # a camera circling above, looking down into the bowl
+    eyes = [[0.35 * np.cos(a), 0.35 * np.sin(a), 0.45] for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+    E = np.stack([look_at(e, [0, 0, 0.03]) for e in eyes])
+    camera = Camera(np.repeat(K[None], len(E), 0), E, 200, 200)
+    seq = _render([bowl], pose[None, None].repeat(len(E), 1), camera)
+    masks = _masks(seq, 0)
+    mesh, est = reconstruct_mesh(seq, camera, masks, 0, support=Ground())
+    assert mesh.watertight
+    solid = 2 / 3 * np.pi * 0.06**3  # the bowl filled to the rim
+    assert mesh.volume < 0.6 * solid, (mesh.volume, bowl.volume)
+    iou, chamfer = _compare(mesh, est, bowl, pose)
+    assert iou > 0.55 and chamfer < 0.004, (iou, chamfer)
+
+
+def test_mover_fused_in_its_own_frame():
+    """With poses_world every frame adds a side of a moving object, and the pose is composed correctly."""
+    scene = toy_scene(n_frames=8, motion="rigid", n_objects=1, seed=3, size=160)
+    inst = scene.instances[0]
+    seq = _render([inst.mesh], inst.poses[None], scene.camera)
+    masks = _masks(seq, 0)
+    anchor = 4
+    # give the motion relative to an arbitrary object frame: only relative motion matters
+    offset = make_pose(t=[0.01, -0.02, 0.005])
+    mesh, pose = reconstruct_mesh(seq, scene.camera, masks, anchor, support=Ground(), poses_world=inst.poses @ offset)
+    assert mesh.watertight
+    iou, chamfer = _compare(mesh, pose, inst.mesh, inst.poses[anchor])
+    assert iou > 0.8 and chamfer < 0.004, (iou, chamfer)
+    # the returned pose is in the world: the mesh lands on the object's observed points
+    pts = transform(backproject(seq[anchor].depth, scene.camera.K[anchor], masks[anchor])[0],
+                    scene.camera.camera_to_world(anchor))
+    from scipy.spatial import cKDTree
+
+    assert np.median(cKDTree(transform(mesh.vertices, pose)).query(pts)[0]) < 0.003
+
+
+def test_frames_where_the_object_moved_are_not_carved():
+    """Without poses_world only views consistent with the anchor are fused; the mover stays whole."""
+    scene = toy_scene(n_frames=6, motion="rigid", n_objects=1, seed=3, size=160)
+    inst = scene.instances[0]
+    seq = _render([inst.mesh], inst.poses[None], scene.camera)
+    mesh, pose = reconstruct_mesh(seq, scene.camera, _masks(seq, 0), 0, support=Ground())
+    iou, _ = _compare(mesh, pose, inst.mesh, inst.poses[0])
+    assert iou > 0.75, iou
+
+
+def test_render_depth_matches_geometry():
+    scene = toy_scene(n_frames=1, motion="static", n_objects=1, seed=0, size=64)
+    inst = scene.instances[0]
+    depth, ids = render_depth([inst.mesh], [inst.poses[0]], scene.camera, 0)
+    assert depth.dtype == np.float32 and ids.dtype == np.int32
+    assert (ids > 0).sum() > 50 and ((depth > 0) == (ids > 0)).all()
+    pts = transform(backproject(depth, scene.camera.K[0])[0], scene.camera.camera_to_world(0))
+    from scipy.spatial import cKDTree
+
+    surface = transform(sample_surface(inst.mesh, 20000)[0], inst.poses[0])
+    assert np.percentile(cKDTree(surface).query(pts)[0], 95) < 0.003
+
+
+def test_bad_inputs_say_what_is_wrong(single_view):
+    scene, seq = single_view
+    masks = _masks(seq, 0)
+    with pytest.raises(InputError, match="masks must be"):
+        reconstruct_mesh(seq, scene.camera, masks[:, :10], 0)
+    with pytest.raises(InputError, match="anchor"):
+        reconstruct_mesh(seq, scene.camera, masks, 5)
+    with pytest.raises(ReconstructionError, match="empty"):
+        reconstruct_mesh(seq, scene.camera, np.zeros_like(masks), 0)
+    tiny = np.zeros_like(masks)
+    tiny[0, 100, 100] = True
+    with pytest.raises(ReconstructionError, match="valid depth"):
+        reconstruct_mesh(seq, scene.camera, tiny, 0)
+    from ovow.io.sequence import ArraySequence
+
+    rgb_only = ArraySequence(np.stack([f.color for f in seq]))
+    with pytest.raises(InputError, match="depth"):
+        reconstruct_mesh(rgb_only, scene.camera, masks, 0)

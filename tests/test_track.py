@@ -1,0 +1,137 @@
+"""Pose tracking: ICP frame to frame, global re-registration on a jump, unseen frames, static locking."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ovow.errors import InputError
+from ovow.recon.geometry import render_rgbd
+from ovow.recon.track import TrackConfig, TrackResult, lock_static, track_instance
+from ovow.scene import Camera, Mesh, invert_se3, make_pose
+from ovow.synth.toy import look_at
+
+
+def _box() -> Mesh:
+    import trimesh
+
+    box = trimesh.creation.box([0.12, 0.07, 0.05])  # no rotational symmetry about z but 180 deg
+    return Mesh(box.vertices, box.faces)
+
+
+def _yaw(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _scene(T: int, jump_at: int | None = None, hidden: tuple[int, ...] = (), moving_camera: bool = False):
+    """A box sliding and turning on a table, seen by a 160 px camera; returns (seq, camera, masks, mesh, poses)."""
+    import trimesh
+
+    mesh = _box()
+    poses = np.stack([make_pose(_yaw(0.4 * t / T), [0.08 * t / T, 0.03 * t / T, 0.025]) for t in range(T)])
+    if jump_at is not None:
+        poses[jump_at:] = make_pose(_yaw(0.6), [-0.08, 0.06, 0.0]) @ poses[jump_at:]
+    slab = trimesh.creation.box([3.0, 3.0, 0.02])
+    slab.apply_translation([0, 0, -0.01])
+    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
+    eyes = [[0.1 * np.sin(0.5 * t / T) if moving_camera else 0.0, -0.45, 0.5] for t in range(T)]
+    E = np.stack([look_at(e, [0, 0, 0]) for e in eyes])
+    camera = Camera(np.repeat(K[None], T, 0), E, 160, 160)
+    seq = render_rgbd([mesh, Mesh(slab.vertices, slab.faces)],
+                      np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]), camera)
+    masks = np.stack([f.mask == 1 for f in seq])
+    masks[list(hidden)] = False
+    return seq, camera, masks, mesh, poses
+
+
+def _errors(result: TrackResult, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame translation (m) and rotation (deg) errors."""
+    t_err = np.linalg.norm(result.poses[:, :3, 3] - poses[:, :3, 3], axis=1)
+    R = np.einsum("tji,tjk->tik", result.poses[:, :3, :3], poses[:, :3, :3])
+    r_err = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return t_err, r_err
+
+
+def _perturbed(pose: np.ndarray) -> np.ndarray:
+    """The anchor pose a mesh stage would give: a few mm and a degree off."""
+    return make_pose(_yaw(np.radians(1.0)), [0.003, -0.002, 0.001]) @ pose
+
+
+@pytest.mark.parametrize("moving_camera", [False, True])
+def test_tracks_a_sliding_turning_box(moving_camera):
+    seq, camera, masks, mesh, poses = _scene(16, moving_camera=moving_camera)
+    anchor = 8
+    result = track_instance(seq, camera, masks, mesh, anchor, poses[anchor])
+    assert result.poses.shape == (16, 4, 4) and result.fitness.shape == (16,) and result.rmse.shape == (16,)
+    t_err, r_err = _errors(result, poses)
+    assert np.median(t_err) < 0.002 and t_err.max() < 0.01, t_err
+    assert np.median(r_err) < 1.0 and r_err.max() < 3.0, r_err
+    assert (result.fitness > 0.9).all() and (result.rmse < 0.003).all()
+    assert result.reregistered == []
+    # world poses are proper rigid transforms
+    R = result.poses[:, :3, :3]
+    assert np.allclose(np.einsum("tji,tjk->tik", R, R), np.eye(3), atol=1e-9)
+
+
+def test_recovers_from_an_inexact_anchor_pose():
+    seq, camera, masks, mesh, poses = _scene(8)
+    result = track_instance(seq, camera, masks, mesh, 0, _perturbed(poses[0]))
+    t_err, r_err = _errors(result, poses)
+    # the anchor keeps the given pose; every other frame is registered to the depth
+    assert t_err[1:].max() < 0.003 and r_err[1:].max() < 1.0, (t_err, r_err)
+
+
+def test_jump_triggers_global_reregistration():
+    seq, camera, masks, mesh, poses = _scene(12, jump_at=6)
+    result = track_instance(seq, camera, masks, mesh, 0, poses[0])
+    assert 6 in result.reregistered
+    t_err, r_err = _errors(result, poses)
+    # a box is symmetric under a half turn: compare to the nearer of the two equivalent poses
+    flipped = poses @ make_pose(_yaw(np.pi))
+    t_alt, r_alt = _errors(result, flipped)
+    r_best = np.minimum(r_err, r_alt)
+    assert np.median(t_err[6:]) < 0.005 and np.median(r_best[6:]) < 3.0, (t_err, r_err, r_alt)
+    # and without the fallback, ICP alone loses the box
+    lost = track_instance(seq, camera, masks, mesh, 0, poses[0], config=TrackConfig(min_fitness=0.0, max_rmse=np.inf))
+    assert lost.reregistered == []
+    assert np.median(_errors(lost, poses)[0][6:]) > 0.02
+
+
+def test_unseen_frames_hold_the_last_pose():
+    seq, camera, masks, mesh, poses = _scene(10, hidden=(6, 7))
+    result = track_instance(seq, camera, masks, mesh, 2, poses[2])
+    assert result.fitness[6] == 0 and result.fitness[7] == 0 and np.isinf(result.rmse[6])
+    assert np.allclose(result.poses[6], result.poses[5]) and np.allclose(result.poses[7], result.poses[5])
+    t_err, _ = _errors(result, poses)
+    assert t_err[8:].max() < 0.005  # picked up again when it reappears
+
+
+def test_world_pose_follows_camera_motion():
+    """eq. 9: with a moving camera, T_w = inv(E_t) @ T_cam keeps a static object still in world."""
+    seq, camera, masks, mesh, _ = _scene(6, moving_camera=True)
+    still = np.repeat(make_pose(t=[0, 0, 0.025])[None], 6, 0)
+    import trimesh
+
+    slab = trimesh.creation.box([3.0, 3.0, 0.02])
+    slab.apply_translation([0, 0, -0.01])
+    seq = render_rgbd([mesh, Mesh(slab.vertices, slab.faces)], np.stack([still, np.repeat(np.eye(4)[None], 6, 0)]),
+                      camera)
+    masks = np.stack([f.mask == 1 for f in seq])
+    result = track_instance(seq, camera, masks, mesh, 0, still[0])
+    assert np.abs(result.poses - still).max() < 0.003
+
+
+def test_lock_static_repeats_the_anchor_pose():
+    poses = np.stack([make_pose(_yaw(0.1 * t), [t, 0, 0]) for t in range(5)])
+    locked = lock_static(poses, 3)
+    assert locked.shape == (5, 4, 4) and np.array_equal(locked, np.repeat(poses[3][None], 5, 0))
+    assert np.allclose(invert_se3(locked[0]) @ poses[3], np.eye(4))
+
+
+def test_bad_inputs():
+    seq, camera, masks, mesh, poses = _scene(3)
+    with pytest.raises(InputError, match="masks must be"):
+        track_instance(seq, camera, masks[:2], mesh, 0, poses[0])
+    with pytest.raises(InputError, match="anchor"):
+        track_instance(seq, camera, masks, mesh, 7, poses[0])
