@@ -240,7 +240,8 @@ def _run_synth(args) -> int:
     config = SynthConfig(
         seed=args.seed, motion=args.motion, n_frames=args.frames, size=args.size, n_objects=parse_range(args.objects),
         layout=args.layout, assets=args.assets, camera=args.camera, fov=args.fov, distance=args.distance,
-        elevation=args.elevation, deformable=args.deformable, shadows=args.shadows, multisample=args.multisample,
+        elevation=args.elevation, arc_degrees=args.arc, deformable=args.deformable, shadows=args.shadows,
+        multisample=args.multisample,
     )
     out = generate(args.output, config)
     meta = json.loads((out / "meta.json").read_text())
@@ -263,6 +264,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--layout", choices=LAYOUTS, default="spread", help="how objects are arranged (default spread)")
     p.add_argument("--assets", metavar="DIR", help="folder of watertight meshes to use instead of the built-in shapes")
     p.add_argument("--camera", choices=CAMERAS, default="static", help="static, or orbiting on an arc (default static)")
+    p.add_argument("--arc", type=float, default=60.0, metavar="DEG", help="azimuth an arc camera sweeps (default 60)")
     p.add_argument("--fov", type=float, default=45.0, help="vertical field of view in degrees (default 45)")
     p.add_argument("--distance", type=float, help="camera distance in metres (default: frame the whole scene)")
     p.add_argument("--elevation", type=float, default=35.0, help="camera elevation in degrees (default 35)")
@@ -443,7 +445,25 @@ def _add_verify(sub) -> None:
     p.set_defaults(func=_run_verify)
 
 
-_COMMANDS = [_add_inspect, _add_preview, _add_bench, _add_export, _add_synth, _add_recon, _add_backends, _add_assemble, _add_verify]
+# --------------------------------------------------------------------------- demo
+
+
+def _run_demo(args) -> int:
+    from ovow.demo import DemoConfig, run_demo
+
+    result = run_demo(args.output, DemoConfig(seed=args.seed))
+    print(result.summary())
+    return 0
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="the whole pipeline on a generated scene: synth, recon, verify, export, preview")
+    p.add_argument("-o", "--output", default="ovow_demo", help="new folder for everything the demo writes (default ovow_demo)")
+    p.add_argument("--seed", type=int, default=7, help="seed of the generated scene")
+    p.set_defaults(func=_run_demo)
+
+
+_COMMANDS = [_add_demo, _add_inspect, _add_preview, _add_bench, _add_export, _add_synth, _add_recon, _add_backends, _add_assemble, _add_verify]
 
 
 # --------------------------------------------------------------------------- entry point

@@ -121,6 +121,24 @@ def test_a_failing_scene_is_recorded_and_the_run_goes_on(sequences, tmp_path, mo
     ]
 
 
+def test_verify_adds_stability_and_survives_a_mujoco_failure(sequences, tmp_path, monkeypatch):
+    import ovow
+    from ovow.errors import SimulationError
+
+    result = run_bench(BenchConfig(method="gt-noise", data=sequences, out=tmp_path, n_scenes=1, verify=True))
+    record = result.records[0]
+    assert record["status"] == "ok" and record["metrics"]["stable"] in (0.0, 100.0)
+
+    def broken(scene, **kwargs):
+        raise SimulationError("MuJoCo rejected the model")
+
+    monkeypatch.setattr(ovow, "verify", broken)
+    result = run_bench(BenchConfig(method="gt-noise", data=sequences, out=tmp_path / "b", n_scenes=1, verify=True))
+    record = result.records[0]
+    assert record["status"] == "ok" and record["metrics"]["stable"] == 0.0 and record["metrics"]["valid"] == 0.0
+    assert "rejected" in record["verify_error"] and record["metrics"]["scene_iou_aabb"] > 0
+
+
 def test_cli_bench_prints_the_table(sequences, tmp_path, capsys):
     from ovow.cli import main
 

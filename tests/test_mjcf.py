@@ -194,3 +194,31 @@ def test_deformable_flex_round_trip(tmp_path):
         mujoco.mj_step(model, data)
     assert data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
     assert data.flexvert_xpos[:, 2].min() > -0.005
+
+
+def test_textures_and_vertex_colours_reach_mujoco(tmp_path):
+    scene = toy_scene(2, "static", 2)
+    box, ball = scene.instances
+    rng = np.random.default_rng(0)
+    # a textured box (uv per vertex) and a ball coloured red above the equator, blue below
+    texture = rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)
+    uv = rng.uniform(0, 1, (len(box.mesh.vertices), 2))
+    textured = Mesh(box.mesh.vertices, box.mesh.faces, uv=uv, texture=texture)
+    colours = np.where(ball.mesh.vertices[:, 2:3] > 0, [[255, 0, 0, 255]], [[0, 0, 255, 255]]).astype(np.uint8)
+    coloured = Mesh(ball.mesh.vertices, ball.mesh.faces, vertex_colors=colours)
+    scene = scene.with_instances([Instance(box.label, "static", textured, box.poses),
+                                  Instance(ball.label, "static", coloured, ball.poses)])
+    model = _load(to_mjcf(scene, tmp_path / "out", cache_dir=tmp_path / "cache"))
+    assert model.ntex == 2
+    mesh_id = model.geom_dataid[model.geom(f"{ball.label}_visual").id]
+    tex_id = model.mat_texid[model.geom_matid[model.geom(f"{ball.label}_visual").id], mujoco.mjtTextureRole.mjTEXROLE_RGB]
+    h, w = model.tex_height[tex_id], model.tex_width[tex_id]
+    image = model.tex_data[model.tex_adr[tex_id] : model.tex_adr[tex_id] + h * w * 3].reshape(h, w, 3)
+    tc = model.mesh_texcoord[model.mesh_texcoordadr[mesh_id] :][: model.mesh_texcoordnum[mesh_id]]
+    face_tc = model.mesh_facetexcoord[model.mesh_faceadr[mesh_id] :][: model.mesh_facenum[mesh_id]]
+    face_colour = np.round(colours[coloured.faces, :3].mean(axis=1))
+    for f in range(0, len(face_tc), 7):
+        u, v = tc[face_tc[f, 0]]
+        np.testing.assert_array_equal(image[int(v * h), int(u * w)], face_colour[f])
+    textured_mesh = model.geom_dataid[model.geom(f"{box.label}_visual").id]
+    assert model.mesh_texcoordnum[textured_mesh] == len(uv)

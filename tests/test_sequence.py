@@ -371,3 +371,12 @@ def test_describe_sequence(tmp_path):
     assert "depth: 0.661 / 0.876 / 8.992 m" in real and "7.9% invalid" in real
     rgb = describe_sequence(ArraySequence(np.zeros((2, 4, 4, 3), np.uint8)))
     assert "K: none" in rgb and "depth: none" in rgb and "masks: none" in rgb
+
+
+def test_masks_false_ignores_the_inputs_masks(tmp_path):
+    from ovow.synth import SynthConfig, generate
+
+    seq_dir = generate(tmp_path / "seq", SynthConfig(seed=0, n_frames=2, size=64, n_objects=3))
+    assert open_sequence(seq_dir).has_masks
+    seq = open_sequence(seq_dir, masks=False)
+    assert not seq.has_masks and seq[0].mask is None

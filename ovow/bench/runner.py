@@ -33,6 +33,7 @@ import numpy as np
 
 from ovow.bench.methods import METHODS, scene_seed
 from ovow.bench.metrics import METRICS, BenchError, MetricsConfig, evaluate
+from ovow.errors import OvowError
 from ovow.io.atomic import atomic_file
 from ovow.progress import progress
 from ovow.scene import Motion, Scene
@@ -40,9 +41,9 @@ from ovow.scene import Motion, Scene
 log = logging.getLogger("ovow.bench")
 
 #: columns the runner adds to the metrics: key -> (unit, higher is better, title).
-#: valid: % of scenes whose reconstruction passes ``Scene.validate`` (watertight, positive
-#: volume) and, with ``--verify``, the contact check of ``ovow.verify``; a scene the method
-#: fails on counts as invalid. stable: % that ``ovow.verify`` finds stable (``--verify``).
+#: valid: % of scenes whose reconstruction has objects, passes ``Scene.validate`` (watertight,
+#: positive volume) and, with ``--verify``, the contact check of ``ovow.verify``; a scene the
+#: method fails on counts as invalid. stable: % that ``ovow.verify`` finds stable (``--verify``).
 #: time_per_frame_s: wall time of the method / frames. peak_mem_gb: peak resident memory of
 #: the process while the method runs (sampled every 20 ms; CPU memory, there is no GPU here).
 RUN_COLUMNS: dict[str, tuple[str, bool, str]] = {
@@ -227,13 +228,19 @@ def score_scene(job: SceneJob, config: BenchConfig) -> dict:
         stage = "metrics"
         start = time.perf_counter()
         metrics = evaluate(gt, pred, config=config.metrics, video=_open_video(path))
-        # valid: simulation-ready meshes (Scene.validate), and in contact when verified in MuJoCo
-        valid = not pred.validate()
+        # valid: at least one object, simulation-ready meshes (Scene.validate), and in
+        # contact when verified in MuJoCo
+        valid = bool(pred.instances) and not pred.validate()
         metrics["time_per_frame_s"] = elapsed / gt.n_frames
         metrics["peak_mem_gb"] = memory.peak_gb
         if config.verify:
-            stage = "verify"
-            stable, in_contact = _verify(pred)
+            # a scene MuJoCo cannot build or step is unstable, not a lost result
+            stable, in_contact = False, False
+            if pred.instances:
+                try:
+                    stable, in_contact = _verify(pred)
+                except OvowError as exc:
+                    record["verify_error"] = f"{type(exc).__name__}: {exc}"
             metrics["stable"] = 100.0 * stable
             valid = valid and in_contact is not False
         metrics["valid"] = 100.0 * valid

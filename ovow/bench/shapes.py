@@ -36,13 +36,10 @@ def _occupancy(scene, points: np.ndarray, rays: int = 1) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Solid:
-    """A mesh prepared for volume tests: its inside lattice, volume and ray-casting scene.
+    """A mesh prepared for volume tests: samples inside it, its volume and ray-casting scene.
 
-    Parameters
-    ----------
-    vertices : (V, 3) float, object frame, metres
-    faces : (F, 3) int
-    n_inside : about how many lattice points to keep inside the mesh
+    Build with :meth:`build` from ``vertices`` (V, 3) float (object frame, metres) and
+    ``faces`` (F, 3) int.
     """
 
     vertices: np.ndarray
@@ -58,8 +55,8 @@ class Solid:
 
     @classmethod
     def build(cls, vertices: np.ndarray, faces: np.ndarray, n_inside: int = 4000, seed: int = 0) -> Solid:
-        """Stratified samples (one uniform point per cell of a lattice over the bounding box)
-        kept where they are inside; unlike cell centres they do not alias with box faces."""
+        """About ``n_inside`` stratified samples (one uniform point per cell of a lattice over
+        the bounding box, kept where inside); unlike cell centres they do not alias with box faces."""
         from ovow.scene import edges_watertight
 
         vertices = np.asarray(vertices, np.float64)
@@ -69,7 +66,7 @@ class Solid:
         volume = abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
         lo, hi = vertices.min(axis=0), vertices.max(axis=0)
         box_volume = float(np.prod(np.maximum(hi - lo, 1e-9)))
-        # lattice spacing so that about n_inside cell centres fall inside the solid
+        # lattice spacing so that about n_inside cells fall inside the solid
         fill = max(volume / box_volume, 1e-3)
         h = (box_volume / (n_inside / fill)) ** (1.0 / 3.0)
         axes = [lo[a] + h * (np.arange(max(int(np.ceil((hi[a] - lo[a]) / h)), 1)) + 0.5) for a in range(3)]
@@ -83,7 +80,7 @@ def solid_iou(a: Solid, pose_a: np.ndarray, b: Solid, pose_b: np.ndarray) -> flo
     """Volumetric IoU of two solids placed by object-to-common-frame poses (4, 4).
 
     The intersection volume is estimated from both sides, ``|A n B| ~ V_A f_AB`` where
-    ``f_AB`` is the fraction of A's inside lattice that falls inside B (and symmetrically),
+    ``f_AB`` is the fraction of A's inside samples that fall inside B (and symmetrically),
     and the two estimates are averaged; the volumes themselves are exact (divergence
     theorem). Identical solids give exactly 1.0. Stratified sampling makes each fraction
     unbiased with a standard error below the Monte-Carlo one, ``sqrt(f (1 - f) / n)``:

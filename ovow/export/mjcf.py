@@ -212,6 +212,71 @@ def _camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return c2w[:, :3, 3].copy(), _quat_wxyz(R)
 
 
+def _add_rigid(spec, inst, name: str, frame: int, hull_set, material, rgba, assets, config: MjcfConfig, *, welded: bool):
+    """One body for a rigid or static instance: explicit inertial, visual mesh, collision hulls."""
+    import mujoco
+
+    from ovow.export.inertia import mass_properties
+    from ovow.export.materials import texture_png
+
+    pose = inst.poses[frame]
+    props = mass_properties(inst)
+    body = spec.worldbody.add_body(name=name, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
+    body.explicitinertial = True
+    body.mass = props.mass
+    body.ipos = props.com.tolist()
+    tensor = props.inertia
+    body.fullinertia = [tensor[0, 0], tensor[1, 1], tensor[2, 2], tensor[0, 1], tensor[0, 2], tensor[1, 2]]
+    if not welded:
+        body.add_freejoint(name=f"{name}_free")
+    mesh = inst.mesh
+    uv = face_uv = png = None
+    if mesh.texture is not None:
+        png, uv = texture_png(mesh), mesh.uv
+    elif mesh.vertex_colors is not None and np.ptp(mesh.vertex_colors, axis=0).any():
+        png, uv, face_uv = _palette_texture(mesh)
+    if png is not None:
+        tex = spec.add_texture(name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D, file=_asset(assets, png, "png"))
+        material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+        material.rgba = [1.0, 1.0, 1.0, float(rgba[3])]
+    visual = spec.add_mesh(name=f"{name}_visual", file=_asset(assets, _obj_bytes(mesh.vertices, mesh.faces, uv, face_uv), "obj"))
+    # shell inertia: MuJoCo never fails on a thin visual mesh ("mesh volume is too small")
+    visual.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    body.add_geom(
+        name=f"{name}_visual",
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname=visual.name,
+        material=material.name,
+        group=config.visual_group,
+        contype=0,
+        conaffinity=0,
+        density=0,
+    )
+    for k, (hv, hf) in enumerate(hull_set.hulls):
+        hull = spec.add_mesh(name=f"{name}_hull_{k:03d}", file=_asset(assets, _obj_bytes(hv, hf), "obj"))
+        hull.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+        body.add_geom(
+            name=f"{name}_collision_{k:03d}",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=hull.name,
+            group=config.collision_group,
+            friction=[inst.friction, 0.005, 0.0001],
+            rgba=[*rgba[:3], 0.5],
+            density=0,
+        )
+    return props
+
+
+def _add_deformable(spec, inst, name: str, frame: int, points, tets, material, config: MjcfConfig) -> None:
+    """A mocap body at the instance pose holding the instance's flex (see :mod:`ovow.export.flex`)."""
+    from ovow.export.flex import add_flex
+
+    pose = inst.poses[frame]
+    body = spec.worldbody.add_body(name=name, mocap=True, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
+    flex = add_flex(spec, body, name, inst, points, tets, config.flex)
+    flex.material = material.name
+
+
 # --------------------------------------------------------------------------- spec
 
 
@@ -246,9 +311,8 @@ def build_spec(
     """
     from ovow._mujoco import import_mujoco
     from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
-    from ovow.export.flex import add_flex, tetrahedralize
-    from ovow.export.inertia import mass_properties
-    from ovow.export.materials import base_rgba, texture_png
+    from ovow.export.flex import tetrahedralize
+    from ovow.export.materials import base_rgba
     from ovow.export.names import unique_safe_names
 
     mujoco = import_mujoco()
@@ -305,20 +369,16 @@ def build_spec(
 
     report: dict = {"names": dict(sorted(names.items())), "frame": frame, "mass": {}, "deformables": {}, "warnings": []}
     deformation: dict[str, np.ndarray] = {}
-    flex_nodes: dict[str, tuple] = {}
+    flex_nodes: dict[str, np.ndarray] = {}  # body name -> tet points (N, 3), object frame
     for inst in scene.instances:
         name = names[inst.label]
-        pose = inst.poses[frame]
         rgba = base_rgba(inst.mesh)
         material = spec.add_material(name=f"{name}_material", rgba=rgba.tolist())
-        varied_colours = inst.mesh.vertex_colors is not None and bool(np.ptp(inst.mesh.vertex_colors, axis=0).any())
         if inst.motion == Motion.DEFORMABLE:
-            body = spec.worldbody.add_body(name=name, mocap=True, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
             points, tets = tetrahedralize(inst.mesh, edge_length_fac=config.flex.edge_length_fac, cache_dir=cache)
-            flex = add_flex(spec, body, name, inst, points, tets, config.flex)
-            flex.material = material.name
+            _add_deformable(spec, inst, name, frame, points, tets, material, config)
             deformation[name] = inst.vertices
-            flex_nodes[name] = (inst, points)
+            flex_nodes[name] = points
             report["mass"][inst.label] = inst.effective_mass()
             report["deformables"][inst.label] = {
                 "flex": name,
@@ -330,54 +390,10 @@ def build_spec(
                 "poisson": config.flex.poisson,
                 "damping": config.flex.damping,
             }
-            continue
-        props = mass_properties(inst)
-        body = spec.worldbody.add_body(name=name, pos=pose[:3, 3].tolist(), quat=_quat_wxyz(pose[:3, :3]).tolist())
-        body.explicitinertial = True
-        body.mass = props.mass
-        body.ipos = props.com.tolist()
-        tensor = props.inertia
-        body.fullinertia = [tensor[0, 0], tensor[1, 1], tensor[2, 2], tensor[0, 1], tensor[0, 2], tensor[1, 2]]
-        report["mass"][inst.label] = props.mass
-        if not (fix_static and inst.motion == Motion.STATIC):
-            body.add_freejoint(name=f"{name}_free")
-        mesh = inst.mesh
-        uv = face_uv = png = None
-        if mesh.texture is not None:
-            png, uv = texture_png(mesh), mesh.uv
-        elif varied_colours:
-            png, uv, face_uv = _palette_texture(mesh)
-        if png is not None:
-            tex = spec.add_texture(name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D, file=_asset(assets, png, "png"))
-            material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
-            material.rgba = [1.0, 1.0, 1.0, float(rgba[3])]
-        visual = spec.add_mesh(
-            name=f"{name}_visual", file=_asset(assets, _obj_bytes(mesh.vertices, mesh.faces, uv, face_uv), "obj")
-        )
-        # shell inertia: MuJoCo never fails on a thin visual mesh ("mesh volume is too small")
-        visual.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-        body.add_geom(
-            name=f"{name}_visual",
-            type=mujoco.mjtGeom.mjGEOM_MESH,
-            meshname=visual.name,
-            material=material.name,
-            group=config.visual_group,
-            contype=0,
-            conaffinity=0,
-            density=0,
-        )
-        for k, (hv, hf) in enumerate(hulls[inst.label].hulls):
-            hull = spec.add_mesh(name=f"{name}_hull_{k:03d}", file=_asset(assets, _obj_bytes(hv, hf), "obj"))
-            hull.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-            body.add_geom(
-                name=f"{name}_collision_{k:03d}",
-                type=mujoco.mjtGeom.mjGEOM_MESH,
-                meshname=hull.name,
-                group=config.collision_group,
-                friction=[inst.friction, 0.005, 0.0001],
-                rgba=[*rgba[:3], 0.5],
-                density=0,
-            )
+        else:
+            welded = fix_static and inst.motion == Motion.STATIC
+            props = _add_rigid(spec, inst, name, frame, hulls[inst.label], material, rgba, assets, config, welded=welded)
+            report["mass"][inst.label] = props.mass
     if deformation:
         spec.add_text(name="ovow_deformation", data=DEFORMATION_FILE)
     spec.assets = assets
@@ -394,33 +410,29 @@ def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, con
     from ovow.export.flex import node_displacements
 
     model = spec.compile()
-    qpos = np.tile(model.qpos0, (scene.n_frames, 1))
-    qvel = np.zeros((scene.n_frames, model.nv))
-    mpos = np.tile(model.body_pos[model.body_mocapid >= 0][np.argsort(model.body_mocapid[model.body_mocapid >= 0])], (scene.n_frames, 1, 1))
-    mquat = np.tile(model.body_quat[model.body_mocapid >= 0][np.argsort(model.body_mocapid[model.body_mocapid >= 0])], (scene.n_frames, 1, 1))
-
-    def body_id(name: str) -> int:
-        return model.body(name).id
-
-    mpos[:, model.body_mocapid[body_id(CAMERA_BODY)]] = cam_pos
-    mquat[:, model.body_mocapid[body_id(CAMERA_BODY)]] = cam_quat
+    T = scene.n_frames
+    qpos = np.tile(model.qpos0, (T, 1))
+    qvel = np.zeros((T, model.nv))
+    mocap_bodies = np.argsort(model.body_mocapid)[-model.nmocap :] if model.nmocap else np.zeros(0, int)
+    mpos = np.tile(model.body_pos[mocap_bodies], (T, 1, 1))
+    mquat = np.tile(model.body_quat[mocap_bodies], (T, 1, 1))
+    camera = model.body_mocapid[model.body(CAMERA_BODY).id]
+    mpos[:, camera], mquat[:, camera] = cam_pos, cam_quat
+    nx, ny, nz = config.flex.nodes_per_axis()
     for inst in scene.instances:
         name = names[inst.label]
-        bid = body_id(name)
+        bid = model.body(name).id
         if inst.motion == Motion.DEFORMABLE:
+            # the mocap parent carries the pose, the flex nodes the deformation
             mid = model.body_mocapid[bid]
             mpos[:, mid] = inst.poses[:, :3, 3]
             mquat[:, mid] = _quat_wxyz(inst.poses[:, :3, :3])
-            _, points = flex_nodes[name]
-            disp = node_displacements(inst, points, config.flex)
-            vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if scene.n_frames > 1 else np.zeros_like(disp)
-            n = int(np.prod(config.flex.nodes_per_axis()))
-            for idx in range(n):
-                i, rem = divmod(idx, config.flex.nodes_per_axis()[1] * config.flex.nodes_per_axis()[2])
-                j, k = divmod(rem, config.flex.nodes_per_axis()[2])
-                node = model.body(f"{name}_{i}_{j}_{k}")
-                adr = model.jnt_qposadr[node.jntadr[0]]
-                vadr = model.jnt_dofadr[node.jntadr[0]]
+            disp = node_displacements(inst, flex_nodes[name], config.flex)
+            vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if T > 1 else np.zeros_like(disp)
+            for idx in range(nx * ny * nz):
+                i, j, k = idx // (ny * nz), (idx // nz) % ny, idx % nz  # MuJoCo's node order: z fastest
+                jnt = model.body(f"{name}_{i}_{j}_{k}").jntadr[0]
+                adr, vadr = model.jnt_qposadr[jnt], model.jnt_dofadr[jnt]
                 qpos[:, adr : adr + 3] = disp[:, idx]
                 qvel[:, vadr : vadr + 3] = vel[:, idx]
             continue
@@ -429,11 +441,8 @@ def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, con
         jnt = model.body_jntadr[bid]
         adr, vadr = model.jnt_qposadr[jnt], model.jnt_dofadr[jnt]
         qpos[:, adr : adr + 3] = inst.poses[:, :3, 3]
-        quat = _quat_wxyz(inst.poses[:, :3, :3])
-        qpos[:, adr + 3 : adr + 7] = quat
-        lin, ang = _velocities(inst.poses, scene.fps)
-        qvel[:, vadr : vadr + 3] = lin
-        qvel[:, vadr + 3 : vadr + 6] = ang
+        qpos[:, adr + 3 : adr + 7] = _quat_wxyz(inst.poses[:, :3, :3])
+        qvel[:, vadr : vadr + 3], qvel[:, vadr + 3 : vadr + 6] = _velocities(inst.poses, scene.fps)
     for t in range(scene.n_frames):
         spec.add_key(
             name=f"frame_{t:04d}",

@@ -274,6 +274,8 @@ class _FileSequence(Sequence):
 
 
 def _mask_files(masks, default: Path | None, colors: list[Path]) -> list[Path] | None:
+    if masks is False:  # the caller asked to ignore any masks the input has
+        return None
     folder = Path(masks) if masks is not None else default
     if folder is None or (masks is None and not folder.is_dir()):
         return None
@@ -438,7 +440,7 @@ class _VideoSequence(Sequence):
             cap.release()
             self._video.cap = None
         self._masks = None
-        if masks is not None:
+        if masks is not None and masks is not False:
             folder = Path(masks)
             self._masks = list_images(folder, IMAGE_EXTS) if folder.is_dir() else []
             if len(self._masks) != n:
@@ -519,7 +521,8 @@ def open_sequence(path, *, intrinsics=None, depth_scale: float | None = None, ma
     intrinsics : ``"fx,fy,cx,cy"``, a path to a cam_K.txt, or a (3, 3) array; overrides cam_K.txt
     depth_scale : metres per depth unit; overrides meta.json and the defaults (RGB-D folder
         :data:`RGBD_DEPTH_SCALE`, TUM :data:`TUM_DEPTH_SCALE`)
-    masks : folder of instance-id mask images to use instead of ``seq/masks``
+    masks : folder of instance-id mask images to use instead of ``seq/masks``; False ignores
+        the input's masks (ovow then segments the objects itself)
     frames : slice or ``"a:b:step"`` string selecting frames
 
     Raises

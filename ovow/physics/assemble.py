@@ -52,7 +52,7 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     diagonal = scene.diagonal
     if not diagonal > 0:
         raise AssemblyError("the scene's objects span no volume (diagonal 0); check the instance meshes and poses")
-    clouds = [ContactCloud(inst.mesh, config.n_samples, config.seed + i) for i, inst in enumerate(scene.instances)]
+    clouds = [ContactCloud(inst.mesh, config.contact_points, config.seed + i) for i, inst in enumerate(scene.instances)]
 
     ground_info = {"source": "scene", "normal": scene.ground.normal.tolist(), "offset": scene.ground.offset}
     ground = scene.ground
@@ -227,7 +227,11 @@ def smooth_corrections(
     )
     A = sparse.vstack([sparse.eye(T), np.sqrt(lam) * D2]).tocsr()
     b = np.concatenate([target, -np.sqrt(lam) * (D2 @ z)])
-    sol = lsq_linear(A, b, bounds=(lb, np.full(T, np.inf)), method="trf", lsmr_tol="auto", tol=1e-12)
+    bounds = (lb, np.full(T, np.inf))
+    if T <= 1000:  # dense bounded-variable least squares: exact, and fast at video lengths
+        sol = lsq_linear(A.toarray(), b, bounds=bounds, method="bvls")
+    else:
+        sol = lsq_linear(A, b, bounds=bounds, method="trf", lsmr_tol="auto", tol=1e-12)
     return np.maximum(sol.x, lb)
 
 

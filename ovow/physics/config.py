@@ -52,9 +52,10 @@ class AssemblyConfig:
     smooth_lambda: float = 10.0
     """Weight of the second differences (per frame^2) of a mover's corrected height while in contact;
     0 applies the per-frame corrections as they are (extension: the paper corrects each frame alone)."""
-    n_samples: int = 2000
-    """Surface samples per object added to its vertices for contact queries, so coarse meshes
-    (an 8-vertex box) still expose their faces to the nearest-surface search of eq. 13."""
+    contact_points: int = 2000
+    """Area-uniform surface samples per object standing in for its vertices in eq. 11-13 (plus the
+    vertices of coarse meshes): the bottom set is then a fraction of the surface, whatever the
+    tessellation, and the cost per frame does not grow with the mesh."""
     support_min_normal_z: float = 0.5
     """An object surface supports another only where its normal has z >= this (cos 60 deg)."""
     ground: str = "auto"
@@ -73,8 +74,8 @@ class AssemblyConfig:
         for name in ("n_plane", "n_asm", "ransac_iterations", "ransac_points"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_samples < 0:
-            problems.append(f"n_samples must be >= 0, got {self.n_samples}")
+        if self.contact_points < 100:
+            problems.append(f"contact_points must be >= 100, got {self.contact_points}")
         if self.ground not in ("auto", "scene"):
             problems.append(f"ground must be 'auto' or 'scene', got {self.ground!r}")
         if problems:

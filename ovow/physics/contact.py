@@ -27,34 +27,34 @@ def mesh_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
 
 
 class ContactCloud:
-    """The points of one object that take part in contact: its vertices plus surface samples.
+    """The points of one object that take part in contact (its bottom set, its support surface).
 
-    Samples are drawn once (area-uniform, seeded) and kept as barycentric coordinates,
-    so a deformable object's samples follow its surface from frame to frame.
+    ``n_points`` area-uniform surface samples, plus the vertices of a coarse mesh (no more
+    vertices than samples) so its corners are exact. Uniform samples, not vertices, make
+    the bottom set of eq. 11 a fraction of the surface whatever the tessellation (a CAD
+    cylinder's flat cap has no vertices inside its rim), and keep the cost per frame
+    independent of the mesh size. Samples are kept as barycentric coordinates, so a
+    deformable object's samples follow its surface from frame to frame.
 
     Parameters
     ----------
     mesh : the object's mesh (object frame, metres)
-    n_samples : surface samples added to the vertices
+    n_points : surface samples
     seed : sampling seed
     """
 
-    def __init__(self, mesh: Mesh, n_samples: int, seed: int):
+    def __init__(self, mesh: Mesh, n_points: int, seed: int):
+        trimesh = require("trimesh", "contact sampling")
         self.faces = mesh.faces
-        if n_samples > 0:
-            trimesh = require("trimesh", "contact sampling")
-            tm = mesh.to_trimesh()
-            points, self._face = trimesh.sample.sample_surface(tm, n_samples, seed=seed)
-            self._bary = trimesh.triangles.points_to_barycentric(tm.triangles[self._face], points)
-        else:
-            self._face = np.zeros(0, np.int64)
-            self._bary = np.zeros((0, 3))
-        tri = mesh.vertices[mesh.faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        tm = mesh.to_trimesh()
+        points, self._face = trimesh.sample.sample_surface(tm, n_points, seed=seed)
+        self._bary = trimesh.triangles.points_to_barycentric(tm.triangles[self._face], points)
+        self._with_vertices = len(mesh.vertices) <= n_points
+        area = float(tm.area)
+        n = n_points + (len(mesh.vertices) if self._with_vertices else 0)
         #: typical distance (m) between neighbouring contact points: how far off the
         #: nearest point may lie sideways and still be "directly below"
-        self.spacing = float(2.0 * np.sqrt(area / (len(mesh.vertices) + len(self._face))))
-
+        self.spacing = float(2.0 * np.sqrt(area / n))
         self._rigid: LocalCloud | None = None
 
     def points_normals(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,6 +62,8 @@ class ContactCloud:
         fn, vn = mesh_normals(vertices, self.faces)
         tri = vertices[self.faces[self._face]]
         samples = np.einsum("pk,pkd->pd", self._bary, tri)
+        if not self._with_vertices:
+            return samples, fn[self._face]
         return np.concatenate([vertices, samples]), np.concatenate([vn, fn[self._face]])
 
     def local(self, vertices: np.ndarray, rigid: bool) -> LocalCloud:
@@ -85,6 +87,14 @@ class LocalCloud:
     spacing: float
     """typical neighbour distance (m)"""
     _tree: object = field(default=None, repr=False)
+    _corners: np.ndarray | None = field(default=None, repr=False)
+
+    def corners(self) -> np.ndarray:
+        """(8, 3) corners of the object-frame bounding box (cached: reductions over P points add up)."""
+        if self._corners is None:
+            lo, hi = self.points.min(axis=0), self.points.max(axis=0)
+            self._corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return self._corners
 
     def tree(self):
         if self._tree is None:
@@ -120,9 +130,7 @@ class Body:
 
     def world_bounds(self) -> np.ndarray:
         """(2, 3) world AABB (of the object-frame box's corners, so slightly loose)."""
-        lo, hi = self.cloud.points.min(axis=0), self.cloud.points.max(axis=0)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        w = corners @ self.R.T + self.t
+        w = self.cloud.corners() @ self.R.T + self.t
         w[:, 2] += self.dz
         return np.stack([w.min(axis=0), w.max(axis=0)])
 
@@ -204,8 +212,9 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
     out: list[Settled | None] = [None] * len(bodies)
     first_gap = [np.nan] * len(bodies)
     for _ in range(n_asm):
-        bottoms = [bottom_indices(b.z(), p_bot) for b in bodies]
-        heights = [float(b.z()[idx].min()) for b, idx in zip(bodies, bottoms)]
+        zs = [b.z() for b in bodies]
+        bottoms = [bottom_indices(z, p_bot) for z in zs]
+        heights = [float(z[idx].min()) for z, idx in zip(zs, bottoms)]
         settled: list[Body] = []
         for i in np.argsort(heights, kind="stable"):
             body = bodies[i]

@@ -39,11 +39,12 @@ class TrackConfig:
     """Defaults of the tracking stage (lengths in metres)."""
 
     model_points: int = 3000  #: points sampled on the mesh (object frame) to register
-    max_points: int = 2500  #: observed points per frame: masked depth is strided down to about this many
+    max_points: int = 1500  #: observed points per frame: masked depth is strided down to about this many
     mask_erosion_px: int = 2  #: masks are eroded first (edge pixels mix object and background depth)
     corr_coarse: float = 0.03  #: ICP correspondence distance, first pass (absorbs the prediction error)
     corr_fine: float = 0.008  #: ICP correspondence distance, second pass; fitness and rmse are measured with it
-    icp_iterations: int = 30  #: iterations per ICP pass
+    icp_iterations: int = 20  #: most iterations per ICP pass
+    icp_relative: float = 1e-4  #: an ICP pass stops when fitness and rmse change by less than this (relative)
     render_passes: int = 3  #: centroid + point-to-plane passes against the model rendered at the current pose
     degenerate_ratio: float = 0.05  #: a direction is blind to point-to-plane ICP below this share of normal support
     min_fitness: float = 0.6  #: below this fraction of explained observed points, re-register globally
@@ -312,7 +313,7 @@ class _Registrar:
         """
         reg = self.o3d.pipelines.registration
         cfg = self.config
-        crit = reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations)
+        crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, cfg.icp_iterations)
         plane = reg.TransformationEstimationPointToPlane()
         src = obs.cloud
         T_start = T_cam
@@ -323,6 +324,7 @@ class _Registrar:
             T_cam = invert_se3(np.asarray(cam_to_obj))
             observed_mean = np.asarray(src.points).mean(axis=0)
             for _ in range(cfg.render_passes):
+                T_pass = T_cam
                 target = self._rendered(T_cam, obs)
                 if len(target.points) < cfg.min_observed:
                     break
@@ -339,7 +341,8 @@ class _Registrar:
                     shift = observed_mean - transform(np.asarray(target.points), T_cam).mean(axis=0)
                     T_cam = T_cam.copy()
                     T_cam[:3, 3] += blind.T @ (blind @ shift)
-                if not len(blind) and not blind6:  # ICP sees every motion: one fine pass is enough
+                moved = np.linalg.norm(T_cam[:3, 3] - T_pass[:3, 3])
+                if (not len(blind) and not blind6) or moved < 0.1 * cfg.corr_fine:  # nothing left to fix
                     break
         target = self._rendered(T_cam, obs)
         if len(target.points) == 0:

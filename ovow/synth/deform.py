@@ -200,7 +200,9 @@ def simulate(setup: Setup, statics: list[tuple[object, np.ndarray]], *, n_frames
         surface[t] = data.flexvert_xpos[used]
     if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number or not np.isfinite(surface).all():
         raise SimulationError(f"the {setup.kind} soft-body simulation diverged; try another seed")
-    return surface, faces, {"substeps": substeps, "timestep": dt, "soft_vertices": len(used), "soft_faces": len(faces)}
+    report = {"substeps": substeps, "timestep": dt, "soft_vertices": len(used), "soft_faces": len(faces),
+              "young": YOUNG[setup.kind], "poisson": POISSON, "mass": setup.mass}
+    return surface, faces, report
 
 
 def soft_instance(label: str, surface: np.ndarray, faces: np.ndarray, rgba: np.ndarray, *, mass: float,

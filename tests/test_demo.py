@@ -1,0 +1,36 @@
+"""`ovow demo` end to end on a tiny scene: every promised file exists and reloads."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import pytest
+
+from ovow.demo import DemoConfig, run_demo
+from ovow.errors import OvowError
+
+
+def test_demo_writes_everything_it_promises(tmp_path, monkeypatch):
+    monkeypatch.setenv("OVOW_CACHE", str(tmp_path / "cache"))
+    result = run_demo(tmp_path / "demo", DemoConfig(n_frames=8, size=160, n_objects=3))
+    out = tmp_path / "demo"
+    assert (out / "input" / "gt" / "scene.json").is_file()
+    assert (out / "scene" / "scene.json").is_file()
+    for fmt, name in (("mjcf", "scene.xml"), ("urdf", "scene.urdf"), ("usd", "scene.usd")):
+        assert result.exports[fmt] == out / "export" / name and result.exports[fmt].is_file()
+    model = mujoco.MjModel.from_xml_path(str(result.exports["mjcf"]))
+    assert model.nkey == 8
+    assert result.preview.is_file() and result.preview.stat().st_size > 10_000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0.0 <= metrics["object_iou"] <= 1.0
+    assert "stable" in json.loads((out / "stability.json").read_text())
+    summary = result.summary()
+    assert "Object-IoU" in summary and str(out / "preview.png") in summary
+
+
+def test_demo_refuses_a_non_empty_folder(tmp_path):
+    (tmp_path / "keep.txt").write_text("user data")
+    with pytest.raises(OvowError, match="not empty"):
+        run_demo(tmp_path)
+    assert (tmp_path / "keep.txt").read_text() == "user data"

@@ -1,0 +1,165 @@
+"""Scene decomposition: given masks, geometric segmentation, stacking, tracking, labels."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import trimesh
+
+from ovow.io.sequence import ArraySequence
+from ovow.recon.camera import track_camera
+from ovow.recon.geometry import render_rgbd
+from ovow.recon.labels import colour_name, describe, shape_noun
+from ovow.recon.segment import SegmentConfig, decompose, segment
+from ovow.scene import Camera, Mesh, make_pose
+from ovow.synth.toy import look_at
+
+SIZE = 128
+LABEL = re.compile(r"^[a-z]+_[a-z]+_\d+$")
+
+
+def _box(extents) -> Mesh:
+    m = trimesh.creation.box(extents)
+    return Mesh(m.vertices, m.faces)
+
+
+def _film(objects: list[tuple[Mesh, np.ndarray]], colors, n_frames: int = 1, size: int = SIZE):
+    """Meshes with (T, 4, 4) poses on a slab (z = 0), filmed from a fixed elevated camera."""
+    slab = _box([1.6, 1.6, 0.02])
+    meshes = [m for m, _ in objects] + [slab]
+    poses = np.stack([p for _, p in objects] + [np.repeat(make_pose(t=[0, 0, -0.01])[None], n_frames, 0)])
+    f = 1.2 * size
+    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
+    camera = Camera.static(K, n_frames, size, size, world_to_camera=look_at([0.0, -0.55, 0.55], [0.0, 0.0, 0.05]))
+    colors = np.concatenate([np.asarray(colors, np.uint8), [[150, 140, 120]]])
+    seq = render_rgbd(meshes, poses, camera, colors=colors)
+    return seq, camera
+
+
+def _still(pose, T=1):
+    return np.repeat(np.asarray(pose, np.float64)[None], T, 0)
+
+
+def _without_masks(seq) -> ArraySequence:
+    return ArraySequence(np.array([f.color for f in seq]), np.array([f.depth for f in seq]), K=seq.K)
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _spread(T=1):
+    return [
+        (_box([0.08, 0.06, 0.1]), _still(make_pose(t=[-0.15, 0.0, 0.05]), T)),
+        (Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.04, height=0.12, sections=48)),
+         _still(make_pose(t=[0.0, 0.1, 0.06]), T)),
+        (Mesh.from_trimesh(trimesh.creation.icosphere(3, radius=0.05)), _still(make_pose(t=[0.15, -0.02, 0.05]), T)),
+    ]
+
+
+def test_objects_found_without_masks():
+    seq, camera = _film(_spread(), [[200, 30, 30], [30, 180, 30], [30, 30, 200]])
+    dec = decompose(_without_masks(seq), camera)
+    assert dec.support is not None and not dec.given_masks
+    # the support is the slab top, z = 0 in the toy world (the camera given holds that world)
+    assert dec.support.normal[2] > 0.99 and abs(dec.support.offset) < 0.005
+    assert len(dec.tracks) == 3
+    truth = seq[0].mask
+    for tr in dec.tracks:
+        assert LABEL.match(tr.label), tr.label
+        best = max(_iou(tr.masks[0], truth == i) for i in (1, 2, 3))
+        assert best > 0.8
+    assert len({tr.label for tr in dec.tracks}) == 3
+    colours = sorted(tr.label.split("_")[0] for tr in dec.tracks)
+    assert colours == ["blue", "green", "red"]
+
+
+def test_stacked_objects_are_separate_instances():
+    lower = (_box([0.14, 0.14, 0.06]), _still(make_pose(t=[0.0, 0.0, 0.03])))
+    upper = (_box([0.07, 0.07, 0.07]), _still(make_pose(t=[0.0, 0.0, 0.095])))
+    seq, camera = _film([lower, upper], [[200, 200, 40], [40, 40, 200]])
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 2
+    truth = seq[0].mask
+    for i in (1, 2):
+        assert max(_iou(tr.masks[0], truth == i) for tr in tracks) > 0.8
+
+
+def test_moving_object_keeps_one_instance():
+    T = 5
+    poses = np.stack([make_pose(t=[-0.1 + 0.05 * t, 0.0, 0.04]) for t in range(T)])
+    still = _still(make_pose(t=[0.0, 0.15, 0.05]), T)
+    seq, camera = _film([(_box([0.08, 0.08, 0.08]), poses), (_box([0.06, 0.06, 0.1]), still)],
+                        [[200, 40, 40], [40, 200, 40]], n_frames=T)
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 2
+    truth = np.array([f.mask for f in seq])
+    for tr in tracks:
+        assert (tr.areas > 0).all()  # seen, and associated, in every frame
+        ious = [max(_iou(tr.masks[t], truth[t] == i) for i in (1, 2)) for t in range(T)]
+        assert min(ious) > 0.75
+
+
+def test_given_masks_are_used_and_small_ones_dropped():
+    seq, camera = _film(_spread(), [[200, 30, 30], [30, 180, 30], [30, 30, 200]])
+    masks = np.array([f.mask for f in seq])
+    masks[masks == 4] = 0  # the slab is background
+    masks[0, :3, :3] = 9  # a 9-pixel instance: under tau_area
+    given = ArraySequence(np.array([f.color for f in seq]), np.array([f.depth for f in seq]), K=seq.K, masks=masks)
+    dec = decompose(given, camera)
+    assert dec.given_masks and len(dec.tracks) == 3
+    assert any("9" in d and "tau_area" in d for d in dec.dropped)
+    for tr, i in zip(dec.tracks, (1, 2, 3)):
+        assert np.array_equal(tr.masks[0], masks[0] == i)
+    assert dec.support is not None
+
+
+def test_tau_area_is_configurable():
+    seq, camera = _film(_spread(), [[200, 30, 30], [30, 180, 30], [30, 30, 200]])
+    tracks = segment(_without_masks(seq), camera, SegmentConfig(tau_area=10**6))
+    assert tracks == []
+
+
+def test_empty_table_gives_no_instances():
+    seq, camera = _film([], np.zeros((0, 3)))
+    dec = decompose(_without_masks(seq), camera)
+    assert dec.tracks == [] and dec.support is not None
+
+
+def test_no_plane_at_all_gives_no_instances():
+    # depth scattered at random over metres: no plane holds a useful share of it
+    rng = np.random.default_rng(0)
+    colors = rng.integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
+    depths = rng.uniform(0.5, 3.0, (1, 64, 64)).astype(np.float32)
+    seq = ArraySequence(colors, depths, K=np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]))
+    dec = decompose(seq, track_camera(seq).camera)
+    assert dec.tracks == [] and dec.support is None and dec.dropped
+
+
+@pytest.mark.parametrize(
+    ("rgb", "name"),
+    [((220, 30, 30), "red"), ((30, 200, 40), "green"), ((30, 40, 210), "blue"), ((240, 240, 240), "white"),
+     ((20, 20, 20), "black"), ((128, 128, 128), "grey"), ((230, 220, 40), "yellow"), ((110, 60, 20), "brown")],
+)
+def test_colour_names(rgb, name):
+    assert colour_name(np.tile(np.array(rgb, np.uint8), (50, 1))) == name
+
+
+def _visible(mesh: trimesh.Trimesh, n=3000, seed=0) -> np.ndarray:
+    """Points of the half of a surface facing -Y and +Z (roughly what an elevated camera sees)."""
+    pts, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    normals = mesh.face_normals[faces]
+    return pts[normals @ np.array([0.0, -0.7, 0.7]) > 0]
+
+
+def test_shape_nouns():
+    up = np.array([0.0, 0.0, 1.0])
+    assert shape_noun(_visible(trimesh.creation.box([0.1, 0.08, 0.06])), up)[0] == "box"
+    assert shape_noun(_visible(trimesh.creation.icosphere(3, radius=0.05)), up)[0] == "ball"
+    assert shape_noun(_visible(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=64)), up)[0] == "can"
+    assert shape_noun(_visible(trimesh.creation.cylinder(radius=0.1, height=0.01, sections=64)), up)[0] == "plate"
+    noun, desc = describe(np.tile(np.array([200, 30, 30], np.uint8), (10, 1)),
+                          _visible(trimesh.creation.box([0.1, 0.08, 0.06])), up)
+    assert noun == "red_box" and "cm" in desc
