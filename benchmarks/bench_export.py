@@ -11,6 +11,8 @@ stool) and subdivided to about ``--faces`` triangles each, as a scan would be.
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import statistics
 import tempfile
 import time
@@ -60,28 +62,40 @@ def bench_scene(faces: int):
     return base.with_instances(instances)
 
 
+def _cpu() -> tuple[float, float]:
+    """CPU seconds used so far by this process and by its finished children (the CoACD processes)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--preset", default="default", choices=list(PRESETS))
     parser.add_argument("--faces", type=int, default=10000)
     parser.add_argument("--formats", default="all", help="formats to write (default all)")
-    parser.add_argument("--presets", action="store_true", help="also time each preset per object against the convex hull")
+    parser.add_argument("--presets", type=int, default=0, metavar="N",
+                        help="also time each preset against the convex hull on the first N objects")
     args = parser.parse_args()
     scene = bench_scene(args.faces)
     print(f"scene: {len(scene.instances)} objects, {[len(i.mesh.faces) for i in scene.instances]} faces, "
           f"{scene.n_frames} frames; preset {args.preset}")
-    cold, warm, per_format = [], [], {}
+    cold, warm, per_format, cpu_self, cpu_kids, warm_cpu = [], [], {}, [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for run in range(args.runs):
             cache = tmp / f"cache{run}"
-            t0 = time.perf_counter()
+            t0, (s0, k0) = time.perf_counter(), _cpu()
             report = export(scene, tmp / f"cold{run}", args.formats, collision=args.preset, cache_dir=cache)
             cold.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
+            s1, k1 = _cpu()
+            cpu_self.append(s1 - s0)
+            cpu_kids.append(k1 - k0)
+            t0, (s0, _) = time.perf_counter(), _cpu()
             warm_report = export(scene, tmp / f"warm{run}", args.formats, collision=args.preset, cache_dir=cache)
             warm.append(time.perf_counter() - t0)
+            warm_cpu.append(_cpu()[0] - s0)
             for stage, seconds in warm_report["seconds"].items():
                 per_format.setdefault(stage, []).append(seconds)
             per_format.setdefault("collision (cold)", []).append(report["seconds"]["collision"])
@@ -94,12 +108,17 @@ def main() -> None:
     print(f"hulls: {hulls}")
     print(f"scene.xml identical across cold runs: {same}")
     print(f"all formats, cold cache: median {statistics.median(cold):.2f} s  (runs {[round(x, 2) for x in cold]})")
-    print(f"all formats, warm cache: median {statistics.median(warm):.2f} s  (runs {[round(x, 2) for x in warm]})")
+    # CPU time does not grow when other work shares the cores, so it estimates an idle machine:
+    # the decomposition processes split over the cores, the writers run in this process
+    cores = len(os.sched_getaffinity(0))
+    print(f"cold CPU: exporter {statistics.median(cpu_self):.2f} s + decomposition {statistics.median(cpu_kids):.2f} s "
+          f"-> about {statistics.median(cpu_self) + statistics.median(cpu_kids) / cores:.1f} s wall on {cores} idle cores")
+    print(f"all formats, warm cache: median {statistics.median(warm):.2f} s  (runs {[round(x, 2) for x in warm]}), CPU {statistics.median(warm_cpu):.2f} s")
     for stage, values in per_format.items():
         print(f"  {stage:>16}: median {statistics.median(values):.3f} s")
     if args.presets:
         print("per object, one process (s, hulls):")
-        for inst in scene.instances:
+        for inst in scene.instances[: args.presets]:
             row = []
             for name in ("hull", "fast", "default", "fine"):
                 times = []

@@ -31,7 +31,7 @@ def main() -> None:
     from ovow.synth.render import render_frames
 
     config = SynthConfig(seed=args.seed, motion=args.motion, n_frames=args.frames, size=args.size)
-    flags = {"shadows": args.realistic, "multisample": args.realistic}
+    flags = {"shadows": args.realistic, "multisample": args.realistic, "textures": config.textures}
     times: dict[str, list[float]] = {"compose": [], "render passes only": [], "render + write (total)": []}
     scene = None
     for _ in range(args.runs):

@@ -16,7 +16,8 @@ Usage::
     python benchmarks/perturbed_stability.py [--cases 50] [--collision hull] [--frames 30] [--json out.json]
 
 A case succeeds when the perturbed scene is unstable or invalid and the assembled one is
-stable. Prints each case and the success rate.
+stable. Prints each case and the success rate, and how many ground-truth scenes are stable
+as generated and after assembly.
 """
 
 from __future__ import annotations
@@ -63,8 +64,8 @@ def _tilted(scene: Scene, degrees: float, rng: np.random.Generator) -> Scene:
     return dataclasses.replace(scene, instances=tuple(instances), camera=camera)
 
 
-def perturbed_case(index: int, n_frames: int) -> tuple[Scene, dict]:
-    """The perturbed scene of case ``index`` and what was done to it."""
+def perturbed_case(index: int, n_frames: int) -> tuple[Scene, Scene, dict]:
+    """The ground-truth scene of case ``index``, its perturbed copy, and what was done to it."""
     rng = np.random.default_rng(1000 + index)
     kind = KINDS[index % 4]
     motion = "static" if (index // 4) % 2 == 0 else "rigid"
@@ -77,6 +78,7 @@ def perturbed_case(index: int, n_frames: int) -> tuple[Scene, dict]:
         except OvowError:
             if attempt == 4:
                 raise
+    gt = scene
     candidates = [inst.label for inst in scene.instances if inst.motion != Motion.DEFORMABLE]
     info = {"case": index, "seed": seed, "kind": kind, "motion": motion, "layout": layout}
     if kind == "lift":
@@ -92,7 +94,7 @@ def perturbed_case(index: int, n_frames: int) -> tuple[Scene, dict]:
         top = next(iter(scene.meta["support"]))
         dz = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.01, 0.02))
         scene, info["object"], info["dz_m"] = _moved(scene, top, dz), top, dz
-    return scene, info
+    return gt, scene, info
 
 
 def main(argv=None) -> int:
@@ -105,7 +107,9 @@ def main(argv=None) -> int:
     rows = []
     start = time.perf_counter()
     for index in range(args.cases):
-        scene, info = perturbed_case(index, args.frames)
+        gt, scene, info = perturbed_case(index, args.frames)
+        info["gt_stable"] = verify(gt, collision=args.collision).stable
+        info["gt_assembled_stable"] = verify(assemble(gt), collision=args.collision).stable
         before = verify(scene, collision=args.collision)
         assembled = assemble(scene)
         after = verify(assembled, collision=args.collision)
@@ -123,7 +127,8 @@ def main(argv=None) -> int:
             f"case {index:3d} {info['kind']:<5} {info['motion']:<6} {info['layout']:<8} "
             f"before stable={before.stable!s:<5} valid={before.valid!s:<5} -> after stable={after.stable!s:<5} "
             f"valid={after.valid!s:<5} (max {info['after_max_cm']} cm, {info['after_max_deg']} deg) "
-            f"{'ok' if info['success'] else 'FAIL'}",
+            f"{'ok' if info['success'] else 'FAIL'}; ground truth stable={info['gt_stable']}, "
+            f"after assembly={info['gt_assembled_stable']}",
             flush=True,
         )
     rate = float(np.mean([r["success"] for r in rows]))
@@ -131,6 +136,8 @@ def main(argv=None) -> int:
     print(f"success rate: {100 * rate:.1f} % of {len(rows)} cases ({time.perf_counter() - start:.0f} s); by kind: "
           + ", ".join(f"{k} {100 * v:.0f} %" for k, v in by_kind.items()))
     print(f"valid after assembly: {100 * np.mean([r['after_valid'] for r in rows]):.1f} %")
+    print(f"ground truth stable: {100 * np.mean([r['gt_stable'] for r in rows]):.1f} %, "
+          f"after assembly: {100 * np.mean([r['gt_assembled_stable'] for r in rows]):.1f} %")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"rate": rate, "by_kind": by_kind, "cases": rows}, fh, indent=2)

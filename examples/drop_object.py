@@ -4,13 +4,16 @@
 """
 
 import argparse
+import os
 import tempfile
 
-import mujoco
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless machines: choose before mujoco is imported
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 import trimesh
 
 import ovow
+from ovow.export.mjcf import body_names
 from ovow.scene import Instance, Mesh, make_pose
 from ovow.synth import SynthConfig, generate
 
@@ -39,7 +42,7 @@ cube = Instance(
 edited = scene.with_instances([*scene.instances, cube])
 
 model, data = ovow.load_mujoco(edited, collision="fast")
-body = model.body(edited.labels.index("dropped_cube_0") + 1).id
+body = model.body(body_names(edited)["dropped_cube_0"]).id
 for _ in range(int(2.0 / model.opt.timestep)):
     mujoco.mj_step(model, data)
 z = data.xpos[body][2]

@@ -6,12 +6,15 @@ Without a bundle, a small synthetic scene's ground truth is used.
 """
 
 import argparse
+import os
 import tempfile
 
-import mujoco
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless machines: choose before mujoco is imported
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 import ovow
+from ovow.export.mjcf import body_names
 from ovow.synth import SynthConfig, generate
 
 parser = argparse.ArgumentParser()
@@ -27,12 +30,13 @@ else:
     scene = ovow.load(seq / "gt")
 
 model, data = ovow.load_mujoco(scene, collision="fast")
+bodies = body_names(scene)  # label -> MuJoCo body name
 key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, f"frame_{args.frame:04d}")
 mujoco.mj_resetDataKeyframe(model, data, key)  # poses and velocities of that video frame
 mujoco.mj_forward(model, data)
-start = {label: data.body(i + 1).xpos.copy() for i, label in enumerate(scene.labels)}
+start = {label: data.body(name).xpos.copy() for label, name in bodies.items()}
 while data.time < args.frame / scene.fps + args.seconds:
     mujoco.mj_step(model, data)
-for i, label in enumerate(scene.labels):
-    moved = np.linalg.norm(data.body(i + 1).xpos - start[label])
+for label, name in bodies.items():
+    moved = np.linalg.norm(data.body(name).xpos - start[label])
     print(f"{label:<20} moved {moved * 100:6.2f} cm in {args.seconds:g} s from frame {args.frame}")

@@ -1,17 +1,39 @@
-"""Import MuJoCo, choosing a headless OpenGL backend before the first import when rendering."""
+"""Import MuJoCo with a headless OpenGL backend chosen before the first import.
+
+MuJoCo reads ``MUJOCO_GL`` once, when ``mujoco`` is first imported, so every ovow module
+imports it through :func:`import_mujoco`: a later renderer then works even if the first
+use was a plain simulation.
+"""
 
 from __future__ import annotations
 
+import ctypes.util
+import logging
 import os
+import sys
 
 from ovow.errors import MissingDependencyError, OvowError
 
+log = logging.getLogger("ovow")
+
+
+def _choose_gl() -> None:
+    """Pick EGL, else OSMesa, unless the user chose (``MUJOCO_GL``) or a display exists."""
+    if "MUJOCO_GL" in os.environ or "mujoco" in sys.modules or os.environ.get("DISPLAY"):
+        return
+    for name, lib in (("egl", "EGL"), ("osmesa", "OSMesa")):
+        if ctypes.util.find_library(lib):
+            os.environ["MUJOCO_GL"] = name
+            log.debug("MUJOCO_GL=%s chosen for headless rendering", name)
+            return
+
 
 def import_mujoco(render: bool = False):
-    """The ``mujoco`` module. With ``render=True`` pick ``MUJOCO_GL`` (egl, then osmesa)
-    unless the user set it, because MuJoCo reads it once, at import."""
-    if render and "MUJOCO_GL" not in os.environ and "mujoco" not in __import__("sys").modules:
-        os.environ["MUJOCO_GL"] = "egl"
+    """The ``mujoco`` module, with a headless GL platform chosen first (see module docstring).
+
+    ``render`` is kept for readability at call sites that go on to render.
+    """
+    _choose_gl()
     try:
         import mujoco
     except ImportError as exc:

@@ -136,16 +136,18 @@ def _add_bench(sub) -> None:
 
 
 def _scene_from_input(path, args):
-    """A scene bundle as is, or a video / RGB-D input reconstructed and assembled first."""
+    """A scene bundle as is, or a video / RGB-D input reconstructed (and assembled, the pipeline's default) first."""
     from ovow.io.bundle import is_bundle
 
     if is_bundle(path):
         from ovow import load
 
         return load(path)
-    from ovow import assemble, reconstruct
+    from ovow.recon.pipeline import reconstruct
 
-    return assemble(reconstruct(_open_input(path, args)))
+    return reconstruct(
+        path, intrinsics=args.intrinsics, depth_scale=args.depth_scale, masks=args.masks, frames=args.frames
+    )
 
 
 def _run_export(args) -> int:
@@ -241,7 +243,7 @@ def _run_synth(args) -> int:
         seed=args.seed, motion=args.motion, n_frames=args.frames, size=args.size, n_objects=parse_range(args.objects),
         layout=args.layout, assets=args.assets, camera=args.camera, fov=args.fov, distance=args.distance,
         elevation=args.elevation, arc_degrees=args.arc, deformable=args.deformable, shadows=args.shadows,
-        multisample=args.multisample,
+        multisample=args.multisample, textures=not args.plain,
     )
     out = generate(args.output, config)
     meta = json.loads((out / "meta.json").read_text())
@@ -271,6 +273,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--deformable", choices=DEFORMABLES, help="soft object for --motion deformable (default: drawn)")
     p.add_argument("--shadows", action="store_true", help="render shadows (slower)")
     p.add_argument("--multisample", action="store_true", help="anti-alias RGB (slower)")
+    p.add_argument("--plain", action="store_true", help="plain object colours, without the procedural pattern")
     p.set_defaults(func=_run_synth)
 
 
@@ -304,9 +307,9 @@ def _run_recon(args) -> int:
     scene.save(args.output)
     recon = scene.meta["recon"]
     cam = recon["camera"]
-    print(f"{len(scene.instances)} object(s), {scene.n_frames} frame(s), camera "
-          f"{'static' if cam['static'] else 'moving (%d keyframes)' % len(cam['keyframes'])}"
-          f"{', from cache' if recon.get('cache') == 'hit' else ''}")
+    motion = "static" if cam["static"] else f"moving ({len(cam['keyframes'])} keyframes)"
+    cached = ", from cache" if recon.get("cache") == "hit" else ""
+    print(f"{len(scene.instances)} object(s), {scene.n_frames} frame(s), camera {motion}{cached}")
     for inst in scene.instances:
         print(f"  {inst.label:<24} {str(inst.motion):<10} {len(inst.mesh.vertices):>6} vertices  {inst.description}")
     for warning in recon.get("warnings", []):
@@ -382,8 +385,9 @@ def _run_assemble(args) -> int:
     ground = info["ground"]
     print(f"ground from {ground['source']}: tilted {ground['tilt_deg']:.2f} deg, now z = 0 (+Z up)")
     for label, rec in info["objects"].items():
-        moved = f"lifted {100 * rec['lift_m']:.2f} cm" if rec["lift_m"] > 0 else ""
-        if rec["drop_m"] > 0:
+        # below 0.05 mm a correction is rounding, not worth a line
+        moved = f"lifted {100 * rec['lift_m']:.2f} cm" if rec["lift_m"] >= 5e-5 else ""
+        if rec["drop_m"] >= 5e-5:
             moved += (", " if moved else "") + f"dropped {100 * rec['drop_m']:.2f} cm"
         print(f"  {label}: on {rec['support']}{', ' + moved if moved else ', unchanged'}")
     print(f"scene: {out}")

@@ -47,7 +47,7 @@ def render_frames(
     (H, W) int32 body ids instead (0 = world / ground).
     """
     from ovow._mujoco import import_mujoco, make_renderer
-    from ovow.export.mjcf import load_mujoco
+    from ovow.export.mjcf import body_names, load_mujoco
 
     mujoco = import_mujoco(render=True)
     model, data = load_mujoco(scene, hulls=hulls, collision=collision)
@@ -56,6 +56,9 @@ def render_frames(
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
     cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "video")
+    body_to_instance = np.zeros(model.nbody, np.int32)
+    for index, name in enumerate(body_names(scene).values()):
+        body_to_instance[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)] = index + 1
     if cam_id < 0:
         raise OvowError("the MuJoCo model has no 'video' camera; re-export the scene with this ovow")
     images = []
@@ -72,8 +75,8 @@ def render_frames(
             out = renderer.render()
             if segmentation:
                 obj_id, obj_type = out[..., 0], out[..., 1]
-                body = np.where(obj_type == mujoco.mjtObj.mjOBJ_GEOM, model.geom_bodyid[np.maximum(obj_id, 0)], 0)
-                images.append(np.where(obj_id >= 0, body, 0).astype(np.int32))
+                geom = (obj_id >= 0) & (obj_type == mujoco.mjtObj.mjOBJ_GEOM)
+                images.append(np.where(geom, body_to_instance[model.geom_bodyid[np.maximum(obj_id, 0)]], 0))
             else:
                 images.append(out.copy())
     return images

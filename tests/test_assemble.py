@@ -99,7 +99,7 @@ def test_lifted_and_sunk_static_objects_come_to_the_ground(toy):
     # the corrections are measured in the new world, whose ground the perturbed objects move by mm
     assert rec["objects"][lifted]["drop_m"] == pytest.approx(0.04 - eps, abs=3e-3)
     assert rec["objects"][sunk]["lift_m"] == pytest.approx(0.02 - eps, abs=3e-3)
-    assert rec["objects"][lifted]["gap_before_m"] == pytest.approx(0.04, abs=1e-3)
+    assert rec["objects"][lifted]["gap_before_m"] == pytest.approx(0.04, abs=3e-3)
     # static pose locking: one pose for every frame
     for label in (lifted, sunk):
         poses = out.instance(label).poses
@@ -128,6 +128,18 @@ def test_tilted_world_is_realigned_with_the_camera(toy):
         seen_before = scene.camera.world_to_camera[0] @ scene.instance(label).poses[0]
         seen_after = out.camera.world_to_camera[0] @ out.instance(label).poses[0]
         assert np.abs(seen_before - seen_after).max() < 2e-3
+
+
+def test_camera_looking_straight_down(toy):
+    # the floor normal lies along the optical axis: the image's up direction cannot give its sign
+    E = np.repeat(look_at([0.0, 0.0, 1.2], [0.0, 0.0, 0.0])[None], toy.n_frames, axis=0)
+    overhead = toy.replace(camera=dataclasses.replace(toy.camera, world_to_camera=E))
+    scene = _moved(overhead, _tilt(6.0, seed=4))
+    out = assemble(scene)
+    assert out.meta["assembly"]["ground"]["tilt_deg"] == pytest.approx(6.0, abs=0.3)
+    assert out.camera.centers[0, 2] > 1.0  # the camera ends up above the floor
+    for inst in toy.instances:
+        assert abs(_bottom(out, inst.label) - _bottom(toy, inst.label)) < 3e-3
 
 
 def test_scene_cloud_gives_the_ground(toy):

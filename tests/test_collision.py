@@ -106,6 +106,8 @@ def test_timeout_falls_back_explicitly(tmp_path):
     hs = decompose(_torus(), preset, cache_dir=tmp_path)
     assert hs.method == "convex_hull_fallback" and hs.n_hulls == 1
     assert "limit" in hs.fallback_reason
+    again = decompose(_torus(), preset, cache_dir=tmp_path)  # the same limit would time out again: cached
+    assert again.cached and again.fallback_reason == hs.fallback_reason
     report = collision_report({"torus_0": hs})
     assert report["fallbacks"] == ["torus_0"]
     assert report["objects"]["torus_0"]["fallback_reason"] == hs.fallback_reason

@@ -72,3 +72,18 @@ def test_export_api_refuses_non_empty_output(tmp_path):
     with pytest.raises(Exception, match="not empty"):
         export(toy_scene(2, "static", 1), out, "mjcf", cache_dir=False)
     assert (out / "mine.txt").read_text() == "keep me"
+
+
+def test_hostile_labels_all_formats_stay_inside_out(tmp_path):
+    from ovow import Instance
+
+    scene = toy_scene(2, "rigid", 4)
+    labels = ['<a "b">', "Ñandú 日本", "x" * 200, "a b"]
+    scene = scene.with_instances([Instance(lbl, i.motion, i.mesh, i.poses) for lbl, i in zip(labels, scene.instances)])
+    out = tmp_path / "out"
+    report = export(scene, out, "all", cache_dir=tmp_path / "cache")
+    written = [p for p in tmp_path.rglob("*") if p.is_file() and "cache" not in p.parts]
+    assert written and all(out in p.parents for p in written)
+    assert all(p.name.isascii() and len(p.name) <= 100 for p in written)
+    assert sorted(report["mjcf"]["names"]) == sorted(labels)
+    assert mujoco.MjModel.from_xml_path(str(out / "scene.xml")).nbody == 2 + len(labels)  # world, camera, objects

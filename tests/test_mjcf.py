@@ -13,8 +13,9 @@ from scipy.spatial.transform import Rotation
 
 from ovow import Instance, Mesh
 from ovow.errors import ExportError
+from ovow.export.flex import FlexConfig
 from ovow.export.inertia import mass_properties
-from ovow.export.mjcf import build_spec, load_mujoco, to_mjcf
+from ovow.export.mjcf import MjcfConfig, build_spec, load_mujoco, to_mjcf
 from ovow.scene import make_pose
 from ovow.synth.toy import toy_scene
 
@@ -163,10 +164,17 @@ def test_failure_leaves_nothing(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] in ([], ["cache"])
 
 
-def test_deformable_flex_round_trip(tmp_path):
+@pytest.fixture(scope="module")
+def tet_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("tets")  # shared so pytetwild runs once for both dof options
+
+
+@pytest.mark.parametrize("dof", ["trilinear", pytest.param("quadratic", marks=pytest.mark.slow)])
+def test_deformable_flex_round_trip(tmp_path, tet_cache, dof):
     scene, scales = _squash_scene()
     out = tmp_path / "out"
-    path = to_mjcf(scene, out, cache_dir=tmp_path / "cache")
+    config = MjcfConfig(flex=FlexConfig(dof=dof))
+    path = to_mjcf(scene, out, cache_dir=tet_cache, config=config)
     model = _load(path)
     data = mujoco.MjData(model)
     assert model.nflex == 1 and model.opt.integrator == mujoco.mjtIntegrator.mjINT_DISCRETE
@@ -174,8 +182,9 @@ def test_deformable_flex_round_trip(tmp_path):
     bid = model.body("ball_2").id
     nodes = [b for b in range(model.nbody) if model.body_parentid[b] == bid]
     assert sum(model.body_mass[nodes]) == pytest.approx(ball.effective_mass(), rel=1e-5)
-    _, report = build_spec(scene, cache_dir=tmp_path / "cache")
-    assert report["deformables"]["ball_2"]["n_tets"] > 0
+    _, report = build_spec(scene, cache_dir=tet_cache, config=config)
+    assert report["deformables"]["ball_2"]["n_tets"] > 0 and report["deformables"]["ball_2"]["dof"] == dof
+    assert model.nq == 2 * 7 + 3 * (5**3 if dof == "quadratic" else 3**3)
     rest = None
     for t in range(scene.n_frames):
         mujoco.mj_resetDataKeyframe(model, data, t)
@@ -222,3 +231,23 @@ def test_textures_and_vertex_colours_reach_mujoco(tmp_path):
         np.testing.assert_array_equal(image[int(v * h), int(u * w)], face_colour[f])
     textured_mesh = model.geom_dataid[model.geom(f"{box.label}_visual").id]
     assert model.mesh_texcoordnum[textured_mesh] == len(uv)
+
+
+def test_multi_hull_body_is_one_body_with_its_mass(tmp_path):
+    t = trimesh.creation.torus(0.08, 0.025, major_sections=24, minor_sections=10)
+    scene = toy_scene(2, "static", 1)
+    torus = Mesh(t.vertices, t.faces)
+    lift = make_pose(t=[0.0, 0.0, 0.025])
+    scene = scene.with_instances([Instance("torus_0", "static", torus, np.stack([lift, lift]))])
+    model = _load(to_mjcf(scene, tmp_path / "out", collision="fast", cache_dir=tmp_path / "cache"))
+    bid = model.body("torus_0").id
+    hulls = [g for g in range(model.ngeom) if model.geom_bodyid[g] == bid and model.geom_group[g] == 3]
+    assert len(hulls) > 2  # the hole is kept: hull count follows the shape
+    # overlapping hulls add no mass: the body has the torus's mass, not the hulls' sum
+    assert model.body_mass[bid] == pytest.approx(500.0 * torus.volume, rel=1e-9)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    for _ in range(1000):
+        mujoco.mj_step(model, data)
+    assert data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+    assert abs(data.xpos[bid][2] - 0.025) < 0.005

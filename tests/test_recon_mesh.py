@@ -74,6 +74,16 @@ def test_single_view_mesh_is_watertight_and_close_to_truth(single_view, k):
     assert np.allclose(pose[:3, :3], np.eye(3))
 
 
+def test_support_is_found_in_the_depth_when_not_given(single_view):
+    scene, seq = single_view
+    inst = scene.instances[0]
+    mesh, pose = reconstruct_mesh(seq, scene.camera, _masks(seq, 0), 0, support=None)
+    iou, _ = _compare(mesh, pose, inst.mesh, inst.poses[0])
+    assert iou > 0.8, iou
+    # the underside was filled down to the table found around the object
+    assert abs(transform(mesh.vertices, pose)[:, 2].min()) < 0.003
+
+
 def test_without_completion_the_shadow_wedge_stays(single_view):
     """The symmetric completion is what removes the unseen wedge behind a box."""
     scene, seq = single_view

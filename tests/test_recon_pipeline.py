@@ -9,7 +9,7 @@ import trimesh
 import ovow
 from ovow.cli import main
 from ovow.errors import InputError, ReconstructionError
-from ovow.io.sequence import ArraySequence, Frame, Sequence
+from ovow.io.sequence import ArraySequence, Sequence
 from ovow.recon.backends import get_backend, list_backends, parse_backend_options
 from ovow.recon.geometry import render_rgbd
 from ovow.recon.motion import MotionConfig, classify_motion, measure_motion
@@ -79,7 +79,8 @@ def test_given_masks_end_to_end(rigid_video):
     assert np.linalg.norm(got - want, axis=1).max() < 0.02
     R_rel = scene.instance(red).poses[-1, :3, :3] @ scene.instance(red).poses[0, :3, :3].T
     angle = np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1)))
-    assert abs(angle - np.degrees(0.4)) < 5.0
+    # a box looks the same after a half turn, so tracking may land on either of the two (+180 deg) answers
+    assert min(abs(angle - np.degrees(0.4)), abs(angle - (180 - np.degrees(0.4)))) < 5.0
 
 
 def test_without_masks_and_assembled(rigid_video):

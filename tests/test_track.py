@@ -122,6 +122,13 @@ def test_world_pose_follows_camera_motion():
     assert np.abs(result.poses - still).max() < 0.003
 
 
+def test_single_frame_input():
+    seq, camera, masks, mesh, poses = _scene(1)
+    result = track_instance(seq, camera, masks, mesh, 0, poses[0])
+    assert result.poses.shape == (1, 4, 4) and np.allclose(result.poses[0], poses[0])
+    assert result.fitness[0] > 0.9 and result.reregistered == []
+
+
 def test_lock_static_repeats_the_anchor_pose():
     poses = np.stack([make_pose(_yaw(0.1 * t), [t, 0, 0]) for t in range(5)])
     locked = lock_static(poses, 3)

@@ -133,6 +133,25 @@ def test_video_frames_are_rendered(boxes, tmp_path):
     assert img.shape == (boxes.camera.height, boxes.camera.width, 3) and img.std() > 1
 
 
+def test_deformable_is_reported_by_its_centre(boxes):
+    import trimesh
+
+    from ovow.scene import Instance, Mesh, Motion, make_pose
+
+    cube = trimesh.creation.box((0.08, 0.08, 0.08))
+    mesh = Mesh(cube.vertices, cube.faces)
+    T = boxes.n_frames
+    soft = Instance(
+        "sponge_9", Motion.DEFORMABLE, mesh, np.repeat(make_pose(t=[0.0, 0.0, 0.1])[None], T, axis=0),
+        vertices=np.repeat(mesh.vertices[None], T, axis=0),
+    )
+    report = verify(boxes.with_instances([*boxes.instances, soft]), seconds=0.5, **HULL)
+    row = next(o for o in report.objects if o.label == "sponge_9")
+    assert row.motion == "deformable" and row.max_rotation is None and row.penetration is None
+    assert row.max_displacement > 0.04  # it was 6 cm above the ground: it falls
+    assert not report.stable
+
+
 def test_cli_verify_reports_unstable_with_exit_code_zero(boxes, tmp_path, capsys):
     src = tmp_path / "scene"
     _shift(boxes, boxes.labels[1], 0.04).save(src)

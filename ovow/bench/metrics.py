@@ -98,8 +98,8 @@ class MetricsConfig:
     n_eval_frames: int = 7
     #: Monte-Carlo samples of the OBB Scene-IoU (standard error <= 0.5 sqrt(2 / n) = 0.0032, see boxes.py)
     obb_samples: int = 50_000
-    #: inside-lattice points per object for the Object-IoU (error below 0.01, see shapes.py)
-    iou_lattice: int = 4000
+    #: stratified samples inside each object for the Object-IoU (error below 0.01, see shapes.py)
+    iou_samples: int = 4000
     #: surface samples per object for Chamfer-L2 / F-score
     surface_samples: int = 2000
     #: a matched pair with zero IoU still counts as matched when its centroids are this close (m)
@@ -161,7 +161,7 @@ class _Object:
     def solid(self, t: int) -> Solid:
         key = self._key(t)
         if key not in self._solids:
-            self._solids[key] = Solid.build(self.inst.local_vertices(t), self.inst.mesh.faces, self.config.iou_lattice)
+            self._solids[key] = Solid.build(self.inst.local_vertices(t), self.inst.mesh.faces, self.config.iou_samples)
         return self._solids[key]
 
     def obb(self, t: int):

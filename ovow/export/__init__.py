@@ -4,8 +4,9 @@
 >>> report = export(scene, "out", formats="all")      # out/scene.xml, out/scene.urdf, out/scene.usd
 
 Every exporter is deterministic (the same scene gives the same scene files and assets;
-only the timings in ``export_report.json`` change) and atomic (a temporary folder
-renamed into place). The convex hulls are computed once (cached on disk, see
+only the timings in ``export_report.json`` change; for deformables this holds through
+the tetrahedra cache, because fTetWild itself differs run to run) and atomic (a
+temporary folder renamed into place). The convex hulls are computed once (cached on disk, see
 :mod:`ovow.export.collision`) and shared by all formats.
 """
 

@@ -77,8 +77,8 @@ class CollisionPreset:
 
 
 #: Named presets, coarse to fine. "hull" is the plain convex hull (no CoACD).
-#: Times per object (~20k-face scans, one core, see benchmarks/bench_export.py): hull ~0.02 s,
-#: fast a few s, default ~2x fast, fine ~10x fast.
+#: Wall time per object (20-30k-face solids, one process on a shared 2-core machine, see
+#: benchmarks/bench_export.py): hull 0.01-0.03 s; fast 1-7 s; default 2-16 s; fine 4-48 s.
 PRESETS: dict[str, CollisionPreset] = {
     "hull": CollisionPreset(threshold=1.0, max_convex_hull=1, decimate=False, max_ch_vertex=256, timeout_s=10.0),
     "fast": CollisionPreset(
@@ -350,7 +350,9 @@ def _prepare(job: _Job, cache_dir: Path | None) -> None:
         _cache_write(cache_dir, _key(job.mesh, job.preset, fallback=False), job.result)
 
 
-def _finish(job: _Job, parts, reason: str | None, cache_dir: Path | None) -> None:
+def _finish(job: _Job, parts, reason: str | None, cache_dir: Path | None, *, timed_out: bool = False) -> None:
+    """Record CoACD's parts, or the convex-hull fallback and why. Only time-outs are cached as
+    fallbacks: a crash or a missing package may be gone next time."""
     seconds = time.perf_counter() - job.start
     hulls = _clean_parts(parts, abs(job.mesh.volume)) if parts is not None else []
     if parts is not None and not hulls:
@@ -360,7 +362,17 @@ def _finish(job: _Job, parts, reason: str | None, cache_dir: Path | None) -> Non
         _cache_write(cache_dir, _key(job.mesh, job.preset, fallback=False), job.result)
     else:
         job.result = HullSet((job.hull,), "convex_hull_fallback", seconds, fallback_reason=reason)
-        _cache_write(cache_dir, _key(job.mesh, job.preset, fallback=True), job.result)
+        if timed_out:
+            _cache_write(cache_dir, _key(job.mesh, job.preset, fallback=True), job.result)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec (Linux): get SIGKILL when the exporting process dies, so no CoACD outlives it."""
+    import ctypes
+    import signal
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def _start(job: _Job, tmp: Path, index: int) -> None:
@@ -385,6 +397,7 @@ def _start(job: _Job, tmp: Path, index: int) -> None:
             stdout=subprocess.DEVNULL,  # CoACD logs to stdout
             stderr=err,
             env=env,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
     job.start = time.perf_counter()
 
@@ -419,15 +432,17 @@ def _run_jobs(jobs: list[_Job], workers: int, cache_dir: Path | None) -> None:
                     index += 1
                 time.sleep(0.02)
                 for job in list(running):
+                    timed_out = False
                     if job.proc.poll() is not None:
                         parts, reason = _collect(job)
                     elif time.perf_counter() - job.start >= job.preset.timeout_s:
                         job.proc.kill()
                         job.proc.wait()
                         parts, reason = None, f"CoACD exceeded the {job.preset.timeout_s:g} s limit"
+                        timed_out = True
                     else:
                         continue
-                    _finish(job, parts, reason, cache_dir)
+                    _finish(job, parts, reason, cache_dir, timed_out=timed_out)
                     running.remove(job)
                     next(done, None)
         finally:  # on error or interrupt no CoACD process outlives the export

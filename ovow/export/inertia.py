@@ -16,6 +16,7 @@ body is so flat that ``A + B >= C`` holds only to rounding).
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,15 +80,26 @@ def _box_props(mesh: Mesh, min_thickness: float):
     return volume, transform[:3, 3].copy(), R @ local @ R.T
 
 
+#: results per (immutable) instance, so the three exporters of one scene compute them once
+_RESULTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def mass_properties(instance: Instance, *, config: InertiaConfig | None = None) -> MassProperties:
     """Mass properties of ``instance`` from its mesh (the template mesh for deformables).
 
     Uses ``instance.mass`` when given, else ``instance.density`` times the volume.
     Raises :class:`ExportError` when the mesh has no extent at all (a point or a line).
     """
+    config = config or InertiaConfig()
+    per_config = _RESULTS.setdefault(instance, {})
+    if config not in per_config:
+        per_config[config] = _compute(instance, config)
+    return per_config[config]
+
+
+def _compute(instance: Instance, config: InertiaConfig) -> MassProperties:
     import trimesh
 
-    config = config or InertiaConfig()
     mesh = instance.mesh
     extent = np.ptp(mesh.vertices, axis=0)
     if np.sort(extent)[1] <= 0:

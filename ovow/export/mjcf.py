@@ -280,6 +280,14 @@ def _add_deformable(spec, inst, name: str, frame: int, points, tets, material, c
 # --------------------------------------------------------------------------- spec
 
 
+def body_names(scene: Scene) -> dict[str, str]:
+    """``{label: MuJoCo body name}``: the sanitised label, kept clear of ovow's own names."""
+    from ovow.export.names import unique_safe_names
+
+    reserved = {GROUND, CAMERA_BODY, "world"}
+    return {label: (f"{n}_obj" if n in reserved else n) for label, n in unique_safe_names(scene.labels).items()}
+
+
 def build_spec(
     scene: Scene,
     *,
@@ -313,7 +321,6 @@ def build_spec(
     from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
     from ovow.export.flex import tetrahedralize
     from ovow.export.materials import base_rgba
-    from ovow.export.names import unique_safe_names
 
     mujoco = import_mujoco()
     config = config or MjcfConfig()
@@ -326,9 +333,7 @@ def build_spec(
     missing = [label for label in scene.labels if label not in hulls]
     if missing:
         raise ExportError(f"no collision hulls for {missing}; compute them with ovow.export.collision.scene_hulls(scene)")
-    names = unique_safe_names(scene.labels)
-    reserved = {GROUND, CAMERA_BODY, "world"}
-    names = {label: (f"{n}_obj" if n in reserved else n) for label, n in names.items()}
+    names = body_names(scene)
     has_flex = any(inst.motion == Motion.DEFORMABLE for inst in scene.instances)
 
     spec = mujoco.MjSpec()

@@ -49,38 +49,56 @@ def plane_candidates(
     return planes
 
 
-def hull_band(points: np.ndarray, band: float) -> np.ndarray:
-    """The points within ``band`` (m) of the boundary of their convex hull, (M, 3).
+def hull_planes(points: np.ndarray, n_plane: int, band: float, keep=None) -> list[dict]:
+    """Up to ``n_plane`` faces of the convex hull of ``points``, the most populated first.
 
     Without a scene cloud the ground must be found among the objects' own points, where
     a tilted plane slicing through curved surfaces can hold more RANSAC inliers than the
-    sparse contact layer. The plane every object rests on supports their union, so its
-    contact points lie on the union's convex hull; searching only the hull's boundary
-    leaves RANSAC the support planes to choose from.
+    sparse contact layer. The plane every object rests on supports their union, so it is
+    a face of the union's convex hull; the hull's faces holding the most points within
+    ``band`` (m) are candidates, coplanar triangles counted once. ``keep(normal, offset)``
+    can reject faces first (normal pointing into the hull: the side the points are on).
+
+    Returns
+    -------
+    list of ``{"normal": (3,), "offset": float, "inliers": int}`` like :func:`plane_candidates`.
     """
     from scipy.spatial import ConvexHull, QhullError
 
     try:
         eq = ConvexHull(points).equations  # (F, 4): n . x + d <= 0 inside, n outward
-    except QhullError:  # flat or degenerate: every point is on the boundary
-        return points
-    depth = np.full(len(points), np.inf)
+    except QhullError:  # flat or degenerate: no faces to offer
+        return []
+    counts = np.zeros(len(eq), int)
     for start in range(0, len(points), 4096):  # chunks keep the (chunk, F) matrix small
-        chunk = points[start : start + 4096]
-        depth[start : start + 4096] = np.min(-(chunk @ eq[:, :3].T + eq[:, 3]), axis=1)
-    return points[depth <= band]
+        counts += (points[start : start + 4096] @ eq[:, :3].T + eq[:, 3] >= -band).sum(axis=0)
+    planes: list[dict] = []
+    for f in np.argsort(-counts, kind="stable"):
+        normal, offset = -eq[f, :3], -float(eq[f, 3])  # inward: the side the points are on
+        if keep is not None and not keep(normal, offset):
+            continue
+        if any(p["normal"] @ normal > np.cos(np.radians(1.0)) and abs(p["offset"] - offset) < band for p in planes):
+            continue
+        planes.append({"normal": normal, "offset": offset, "inliers": int(counts[f])})
+        if len(planes) == n_plane:
+            break
+    return planes
 
 
 def orient_up(normal: np.ndarray, offset: float, camera: Camera) -> tuple[np.ndarray, float]:
     """Camera-up prior (eq. 10): flip the plane when its normal points down in the images.
 
     The camera is OpenCV (+Y down), so a floor normal seen from above has a negative y
-    component in camera coordinates; the median over frames decides.
+    component in camera coordinates; the median over frames decides. A camera looking
+    straight down sees the normal along its axis (y ~ 0, undecided), so there the side
+    the camera is on decides instead (extension: the camera is above the floor).
     """
-    normal_cam_y = camera.world_to_camera[:, 1, :3] @ normal
-    if np.median(normal_cam_y) > 0:
-        return -normal, -offset
-    return normal, offset
+    normal_cam_y = float(np.median(camera.world_to_camera[:, 1, :3] @ normal))
+    if abs(normal_cam_y) < np.sin(np.radians(10.0)):
+        flip = np.median(camera.centers @ normal + offset) < 0
+    else:
+        flip = normal_cam_y > 0
+    return (-normal, -offset) if flip else (normal, offset)
 
 
 def seen_from_above(normal: np.ndarray, offset: float, camera: Camera, max_roll_deg: float) -> bool:
@@ -127,6 +145,7 @@ def estimate_ground(
     config: AssemblyConfig,
     *,
     search: list[np.ndarray] | None = None,
+    hull: np.ndarray | None = None,
 ) -> tuple[Ground, dict]:
     """The ground plane of the scene: RANSAC candidates, oriented and scored (eq. 10).
 
@@ -136,7 +155,8 @@ def estimate_ground(
     objects : list of (N_i, 3) float64 world points of the (static) objects, used for scoring
     camera : the scene camera (for the camera-up prior)
     diagonal : scene diagonal (m); tolerances are fractions of it
-    search : point sets searched for N_plane candidates each (default: ``[points]``)
+    search : point sets searched by RANSAC for N_plane candidates each (default: ``[points]``)
+    hull : points whose N_plane most populated convex hull faces are candidates too
 
     Returns
     -------
@@ -146,6 +166,10 @@ def estimate_ground(
     planes = []
     for pts in [points] if search is None else search:
         planes += plane_candidates(pts, config.n_plane, band, config.ransac_iterations, config.seed, config.ransac_points)
+    if hull is not None:
+        planes += hull_planes(
+            hull, config.n_plane, band, lambda n, d: seen_from_above(n, d, camera, config.max_camera_roll_deg)
+        )
     if not planes:
         raise AssemblyError(
             f"no ground plane found in {len(points)} points; pass the scene point cloud (cloud=..., "

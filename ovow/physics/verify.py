@@ -16,6 +16,11 @@ Definitions (the paper reports both rates, Tab. 4, without numeric definitions):
   or the ground by more than ``contact_tol`` (0.5 % of the scene diagonal), and none
   floats: each is within ``contact_tol`` of the ground or another object. Distances
   are MuJoCo's signed distances between the collision geoms (``mj_geomDistance``).
+
+MuJoCo counts warnings (BADQACC, contact buffer full, ...) for the whole model, not per
+body, so they are reported once for the scene and make every object unstable.
+Deformables (flex) are judged by the motion of their centre; MuJoCo gives no geom
+distance for a flex, so their initial contact is not measured and never makes a scene invalid.
 """
 
 from __future__ import annotations
@@ -156,6 +161,7 @@ def verify(
     """
     from ovow._mujoco import import_mujoco
     from ovow.export.mjcf import build_spec
+    from ovow.physics.assemble import scene_diagonal
 
     config = with_overrides(config or VerifyConfig(), overrides)
     if not seconds > 0:
@@ -177,8 +183,12 @@ def verify(
     names = report["names"]
     rigid = [inst for inst in scene.instances if inst.motion != Motion.DEFORMABLE]
     bids = np.array([model.body(names[inst.label]).id for inst in rigid], dtype=int)
-    flexes = [(inst, model.flex(names[inst.label]).id) for inst in scene.instances if inst.motion == Motion.DEFORMABLE]
-    contact_tol = config.contact_tol * scene.diagonal
+    flexes = [
+        (inst, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, report["deformables"][inst.label]["flex"]))
+        for inst in scene.instances
+        if inst.motion == Motion.DEFORMABLE
+    ]
+    contact_tol = config.contact_tol * scene_diagonal(scene)
     gaps = _initial_distances(mujoco, model, data, bids)
 
     com0 = data.xipos[bids].copy()

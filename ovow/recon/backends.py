@@ -147,7 +147,7 @@ for _b in (
             "TSDF fusion (VoxelBlockGrid) + space carving + fill to support, watertight"),
     Backend("mesh", "hi3dgen", "ovow_hi3dgen:reconstruct_mesh",
             _hint("github.com/Stable-X/Hi3DGen (with FLUX.2 inpainting)", "ovow_hi3dgen"), True,
-            "FLUX.2 amodal inpainting + Hi3DGen image-to-3D (canonical scale; the scale stage applies)"),
+            "FLUX.2 amodal inpainting + Hi3DGen image-to-3D (canonical scale: needs ovow.recon.scale)"),
     Backend("mesh", "motion324", "ovow_motion324:reconstruct_mesh",
             _hint("the Motion324 model (paper ref. motion324)", "ovow_motion324"), True,
             "Motion324 topology-consistent mesh sequences for deformables"),

@@ -286,16 +286,24 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     if plane_d is not None:
         keep = pts @ up + plane_d > 0.0
         cand, pts = cand[keep], pts[keep]
-    # the anchor mask frustum bounds the object sideways (and keeps neighbours out of it)
+    # the anchor mask frustum bounds the object sideways (and keeps neighbours out of it); inside the
+    # mask's convex outline, voxels hidden behind something nearer (a can standing on a book, a
+    # bottle in front of a box) may be ours too: the completion and the other views decide
+    mask0 = masks[anchor].astype(np.uint8)
     kernel = np.ones((2 * config.mask_dilation_px + 1,) * 2, np.uint8)
-    frustum = cv2.dilate(masks[anchor].astype(np.uint8), kernel) > 0
+    frustum = cv2.dilate(mask0, kernel) > 0
+    outline = np.zeros_like(mask0)
+    cv2.fillConvexPoly(outline, cv2.convexHull(np.argwhere(mask0 > 0)[:, ::-1].astype(np.int32)), 1)
     rows, cols, z = project(transform(pts, ref_to_cam[anchor]), camera.K[anchor])
     inside = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
-    inside[inside] = frustum[rows[inside], cols[inside]]
+    r, c = rows[inside], cols[inside]
+    d0 = seq[anchor].depth[r, c]
+    margin = config.carve_margin_voxels * grid.voxel
+    hidden = (outline[r, c] > 0) & (d0 > 0) & (d0 < z[inside] - margin)
+    inside[inside] = frustum[r, c] | hidden
     cand, pts = cand[inside], pts[inside]
 
     trunc = config.trunc_voxels * grid.voxel
-    margin = config.carve_margin_voxels * grid.voxel
     carved = np.zeros(len(cand), bool)
     tsdf_sum = np.zeros(len(cand), np.float64)
     weight = np.zeros(len(cand), np.float64)

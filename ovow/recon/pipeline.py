@@ -33,7 +33,7 @@ from ovow.errors import InputError, OvowError, ReconstructionError
 from ovow.io.sequence import Sequence, open_sequence
 from ovow.progress import progress, stage
 from ovow.recon.backends import default_backends, get_backend
-from ovow.recon.cache import InputHasher, SceneCache, jsonable, cache_root, stage_key
+from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stage_key
 from ovow.recon.camera import CameraConfig, CameraResult
 from ovow.recon.mesh import MeshConfig
 from ovow.recon.motion import MotionConfig, measure_motion
@@ -242,7 +242,7 @@ def _support_for(track: Track, others: list[Track], seq, camera: Camera, support
 
 
 def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns: dict, config: ReconConfig,
-                    warnings: list[str], timings: dict) -> tuple[Instance, dict]:
+                    timings: dict) -> tuple[Instance, dict]:
     """Mesh, track and classify one instance; returns it with its meta record."""
     masks, anchor = tr.masks, tr.anchor
 
@@ -265,19 +265,15 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
         poses = lock_static(result.poses, anchor)
     elif motion == Motion.RIGID and config.refuse_rigid and len(seq) > 1:
         # the first mesh saw the mover from the anchor only; its tracked poses let every frame add a side
-        mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=None,
+        mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
                              poses_world=result.poses, config=config.mesh)
         offset = invert_se3(result.poses[anchor]) @ pose2
         mesh, poses = mesh2, result.poses @ offset
     elif motion == Motion.DEFORMABLE:
-        try:
-            from ovow.recon.deform import track_deformable
-        except ImportError:
-            warnings.append(f"{tr.label}: moves non-rigidly but no deformable tracker is installed; kept as rigid")
-            motion = Motion.RIGID
-        else:
-            deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor)
-            poses, vertices = deformed.poses, deformed.vertices
+        from ovow.recon.deform import track_deformable
+
+        deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor)
+        poses, vertices = deformed.poses, deformed.vertices
     inst = Instance(tr.label, motion, mesh, poses, vertices=vertices, description=tr.description)
     record = {
         "anchor": anchor,
@@ -370,16 +366,13 @@ def _thaw(meta):
 
 
 def _assemble(scene: Scene, cloud: np.ndarray, timings: dict) -> Scene:
-    """Stage 4, when ovow.physics is available and there is something to place."""
-    recon = _thaw(scene.meta["recon"])
+    """Stage 4 (physics-grounded assembly) when there is something to place."""
     if not scene.instances:
+        recon = _thaw(scene.meta["recon"])
         recon["warnings"] = [*recon.get("warnings", []), "assembly skipped: the scene has no instances"]
         return scene.with_meta(recon=recon)
-    try:
-        from ovow.physics.assemble import assemble
-    except ImportError as exc:
-        recon["warnings"] = [*recon.get("warnings", []), f"assembly skipped: ovow.physics is not available ({exc})"]
-        return scene.with_meta(recon=recon)
+    from ovow.physics.assemble import assemble
+
     with stage("assembly") as st:
         out = assemble(scene, cloud=cloud)
     timings["assemble"] = st.seconds
@@ -415,7 +408,7 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
     for tr in progress(dec.tracks, "objects", total=len(dec.tracks)):
         sup = _support_for(tr, dec.tracks, seq, camera, support)
         try:
-            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, warnings, timings)
+            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, timings)
         except ReconstructionError as exc:
             warnings.append(f"{tr.label}: dropped, {exc}")
             continue

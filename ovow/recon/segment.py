@@ -10,13 +10,15 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
 2. **Object points**: above the support (``tau_plane`` < height < ``max_height``), inside
    its extent, not on any plane and not under one (table legs, the floor under a table).
    So a chair behind the table, the floor and the walls are background.
-3. **Components** per frame on the organised point grid: pixels separated by a depth
-   jump or a concave crease (two objects touching, one stacked on another) do not
-   connect; a component whose colours form two distinct, coherent regions meeting at a
-   non-convex seam is split in two (touching objects at the same depth).
+3. **Components** per frame on the organised point grid (:mod:`ovow.recon.components`):
+   pixels separated by a depth jump or a concave crease (two objects touching, one
+   stacked on another) do not connect; a component whose colours form two distinct,
+   coherent regions meeting at a concave seam is split in two (touching objects at the
+   same depth); parts of one object seen apart are joined again.
 4. **Tracking**: components are matched to the instances of the previous frames by 3D
    overlap after a constant-velocity prediction, with the Hungarian method
-   (``scipy.optimize.linear_sum_assignment``); unmatched components start instances.
+   (``scipy.optimize.linear_sum_assignment``), then by centroid distance; a second piece
+   of an occluded instance joins it; tracks broken by a short gap are joined.
 5. Instances whose largest mask is under ``tau_area`` pixels, or seen in too few frames,
    are dropped; labels come from the labeller (``red_box_0``).
 """
@@ -31,6 +33,7 @@ import numpy as np
 from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
+from ovow.recon.components import frame_components, grid_points, to_world
 from ovow.scene import Camera, Ground
 
 
@@ -53,9 +56,12 @@ class SegmentConfig:
     jump: float = 0.01  #: m, plus jump_rel * depth: neighbours farther apart in depth do not connect
     jump_rel: float = 0.03
     crease_deg: float = 35.0  #: concave bend (deg) between normals that separates touching objects
+    enclosed_share: float = 0.6  #: a part whose image border is this much other parts is inside them
     nest_tol: float = 0.01  #: m: a part within this of another's top and above its bottom is inside it
     touch_height: float = 0.03  #: m: a component reaching this close to the support rests on it
     touch_fraction: float = 0.6  #: ... or whose lowest point is below this fraction of its top height
+    min_support_contact: int = 4  #: px (working resolution) of visible support a resting object must border
+    touch_max: float = 0.06  #: m, but never higher than this (a chair seat behind the table is not resting)
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
@@ -63,6 +69,8 @@ class SegmentConfig:
     colour_crease_deg: float = 10.0  #: a colour seam splits only where the surface bends concavely this much
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
+    match_distance: float = 0.05  #: m, centroid distance that still continues a track without overlap
+    max_gap: int = 10  #: frames an instance may go unseen and still be continued
     min_frames_share: float = 0.05  #: instances seen in fewer frames (share of the video) are dropped
     max_track_points: int = 800  #: points kept per track for matching
     seed: int = 0  #: RANSAC and subsampling
@@ -132,103 +140,6 @@ class Decomposition:
     support: Plane | None = None  #: the plane the objects rest on (None when no plane was found)
     dropped: list[str] = field(default_factory=list)  #: why candidate instances were dropped
     given_masks: bool = False
-
-
-# --------------------------------------------------------------------------- geometry helpers
-
-
-def _grid_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(h, w, 3) camera-frame points of a (subsampled) depth map with intrinsics K; z = 0 where invalid."""
-    h, w = depth.shape
-    u = (np.arange(w) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h) - K[1, 2]) / K[1, 1]
-    return np.stack([u[None, :] * depth, v[:, None] * depth, depth], axis=-1)
-
-
-def _to_world(points: np.ndarray, camera: Camera, t: int) -> np.ndarray:
-    c2w = camera.camera_to_world(t)
-    return points @ c2w[:3, :3].T + c2w[:3, 3]
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot product over the last axis (much faster than ``(a * b).sum(-1)`` for 3-vectors)."""
-    return np.einsum("...i,...i->...", a, b)
-
-
-def _normals(cam_pts: np.ndarray, valid: np.ndarray, k: int, edges: np.ndarray) -> np.ndarray:
-    """(h, w, 3) unit normals from central differences over +-k pixels, facing the camera.
-
-    Sensor depth is quantised and noisy: depth is median-filtered first and the normals
-    smoothed after, or every pixel looks like a crease.
-    """
-    cv2 = require("cv2", "surface normals", "opencv-python-headless")
-    z = cam_pts[..., 2].astype(np.float32)
-    zs = cv2.medianBlur(z, 5).astype(np.float64)
-    zs = np.where(valid & (zs > 0), zs, z)
-    p = cam_pts * (zs / np.where(z > 0, z, 1.0))[..., None]
-    du = np.zeros_like(p)
-    dv = np.zeros_like(p)
-    du[:, k:-k] = p[:, 2 * k:] - p[:, : -2 * k]
-    dv[k:-k] = p[2 * k:] - p[: -2 * k]
-    n = np.cross(du, dv)
-    norm = np.sqrt(_dot(n, n))[..., None]
-    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
-    n[_dot(n, p) > 0] *= -1.0  # towards the camera
-    n = cv2.GaussianBlur(n.astype(np.float32), (0, 0), 1.0).astype(np.float64)
-    norm = np.sqrt(_dot(n, n))[..., None]
-    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
-    # differences across a silhouette mix two surfaces: no normal within k pixels of a depth jump
-    ok = valid & ~cv2.dilate(edges.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
-    ok[:, :k] = ok[:, -k:] = ok[:k] = ok[-k:] = False
-    n[~ok] = 0.0
-    return n
-
-
-def _crease(cam_pts: np.ndarray, normals: np.ndarray, k: int, cos_tol: float, min_length: int) -> np.ndarray:
-    """(h, w) bool: pixels on a concave crease (normals across +-k pixels bend towards each other)."""
-    out = np.zeros(normals.shape[:2], bool)
-    for axis in (0, 1):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[axis] = slice(0, -2 * k)
-        b[axis] = slice(2 * k, None)
-        na, nb = normals[tuple(a)], normals[tuple(b)]
-        d = cam_pts[tuple(b)] - cam_pts[tuple(a)]
-        dn = _dot(d, d)
-        both = (na[..., 2] != 0) & (nb[..., 2] != 0) & (dn > 1e-18)
-        concave = _dot(nb - na, d) < 0
-        bent = _dot(na, nb) < cos_tol
-        hit = both & concave & bent
-        mid = [slice(None)] * 2
-        mid[axis] = slice(k, -k)
-        out[tuple(mid)] |= hit
-    # a crease between two objects is a line; isolated specks are sensor noise
-    from scipy import ndimage
-
-    labels, count = ndimage.label(out, structure=np.ones((3, 3)))
-    if count:
-        sizes = np.bincount(labels.ravel())
-        out &= sizes[labels] >= min_length
-    return out
-
-
-def _jumps(depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
-    """(h, w) bool: pixels with a 4-neighbour farther in depth than the jump tolerance."""
-    tol = cfg.jump + cfg.jump_rel * depth
-    out = np.zeros(depth.shape, bool)
-    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
-    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
-    out[1:] |= dy
-    out[:-1] |= dy
-    out[:, 1:] |= dx
-    out[:, :-1] |= dx
-    return out
-
-
-def _lab(color: np.ndarray) -> np.ndarray:
-    cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
-    return cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2LAB).astype(np.float32) * [100 / 255, 1, 1] - [
-        0, 128, 128]
 
 
 # --------------------------------------------------------------------------- planes
@@ -327,174 +238,26 @@ def find_planes(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], camera:
     return planes, support
 
 
-# --------------------------------------------------------------------------- per-frame components
-
-
-def _object_pixels(world: np.ndarray, valid: np.ndarray, depth: np.ndarray, planes: list[Plane], support: Plane,
-                   cfg: SegmentConfig) -> np.ndarray:
-    """(h, w) bool: pixels above the support, inside its extent, on and under no plane."""
-    flat = world.reshape(-1, 3)
-    tol = (cfg.tau_plane + cfg.tau_plane_rel * depth).reshape(-1)
-    keep = valid.reshape(-1).copy()
-    for plane in planes:
-        dist = plane.distance(flat)
-        inside = plane.inside(flat)
-        keep &= ~(inside & (dist < tol))  # on the plane or under it (table legs, floor under the table)
-    h = support.distance(flat)
-    keep &= (h < cfg.max_height) & support.inside(flat)
-    return keep.reshape(valid.shape)
-
-
-def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
-                     ) -> list[np.ndarray]:
-    """Split one component mask in two when its colours form two distinct, coherent regions."""
-    pix = lab[comp]
-    if len(pix) < 40:
-        return [comp]
-    # 2-means on CIELAB, started from the darkest and brightest pixels
-    centres = np.stack([pix[np.argmin(pix[:, 0])], pix[np.argmax(pix[:, 0])]])
-    for _ in range(8):
-        assign = np.argmin(((pix[:, None, :] - centres[None]) ** 2).sum(-1), axis=1)
-        if assign.min() == assign.max():
-            return [comp]
-        centres = np.stack([pix[assign == j].mean(axis=0) for j in (0, 1)])
-    if np.linalg.norm(centres[0] - centres[1]) < cfg.colour_split_delta:
-        return [comp]
-    parts = []
-    for j in (0, 1):
-        m = np.zeros_like(comp)
-        m[comp] = assign == j
-        labels, count = ndimage.label(m)
-        if count == 0:
-            return [comp]
-        sizes = np.bincount(labels.ravel())[1:]
-        if sizes.max() < cfg.colour_coherence * m.sum():
-            return [comp]  # scattered (print, texture): one object with a pattern
-        parts.append(labels == 1 + np.argmax(sizes))
-    # only a concave seam (one object meeting another) splits; a convex or flat one (the rim of
-    # a can, the printed face of a box) joins parts of one object
-    grow = [ndimage.binary_dilation(p, iterations=2) for p in parts]
-    side = [grow[1] & parts[0], grow[0] & parts[1]]
-    if min(x.sum() for x in side) < 3:
-        return [comp]
-    n = [normals[x].mean(axis=0) for x in side]
-    c = [points[x].mean(axis=0) for x in side]
-    bend = np.degrees(np.arccos(np.clip(n[0] @ n[1] / (np.linalg.norm(n[0]) * np.linalg.norm(n[1]) + 1e-12), -1, 1)))
-    if (n[1] - n[0]) @ (c[1] - c[0]) >= 0 or bend < cfg.colour_crease_deg:
-        return [comp]
-    return parts
-
-
-def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, valid: np.ndarray,
-                     planes: list[Plane], support: Plane, min_pixels: int, cfg: SegmentConfig) -> np.ndarray:
-    """(h, w) int32 component ids (0 = background) of one subsampled frame."""
-    from scipy import ndimage
-
-    depth = cam_pts[..., 2]
-    obj = _object_pixels(world, valid, depth, planes, support, cfg)
-    k = cfg.normal_window
-    jumps = _jumps(np.where(valid, depth, 0.0), cfg)
-    normals = _normals(cam_pts, valid, k, jumps)
-    cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
-    core, count = ndimage.label(obj & ~cut)
-    if count == 0:
-        return np.zeros(obj.shape, np.int32)
-    sizes = np.bincount(core.ravel())
-    small = sizes < min_pixels
-    small[0] = True
-    core[small[core]] = 0
-    lab = _lab(color)
-    out = np.zeros(obj.shape, np.int32)
-    n_out = 0
-    boxes = ndimage.find_objects(core)
-    for i in np.flatnonzero(~small):
-        sl = _grow_box(boxes[i - 1], 3, obj.shape)
-        for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], cfg, ndimage):
-            n_out += 1
-            out[sl][part] = n_out
-    if n_out == 0:
-        return out
-    # pixels on cuts and small specks join the nearest component when depth agrees
-    rest = obj & (out == 0)
-    if rest.any():
-        dist, (ri, ci) = ndimage.distance_transform_edt(out == 0, return_indices=True)
-        agree = np.abs(depth - depth[ri, ci]) < cfg.jump + cfg.jump_rel * depth
-        take = rest & agree & (dist <= 2 * k + 1)
-        out[take] = out[ri, ci][take]
-    return _merge_and_ground(out, support.distance(world.reshape(-1, 3)).reshape(depth.shape), cfg, ndimage)
-
-
-def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple[slice, slice]:
-    """A ``find_objects`` box grown by ``r`` pixels, clipped to the image."""
-    return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
-
-
-def _merge_and_ground(labels: np.ndarray, height: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
-    """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
-
-    A part that touches another in the image, reaches no higher than it and does not reach
-    down as far is seen *inside* it (a cup's inner wall, a lid): one object. A stacked
-    object reaches higher than the one below it and stays separate. Components that neither
-    touch the support nor touch (through others) one that does float: background (a chair
-    back behind the table).
-    """
-    boxes = ndimage.find_objects(labels)
-    if not boxes:
-        return labels
-    r = cfg.normal_window + 2  # reaches across the cut lines between two parts
-    ring = np.ones((2 * r + 1,) * 2, bool)
-    stats, adjacent = {}, {}
-    for i, box in enumerate(boxes, 1):
-        if box is None:
-            continue
-        sl = _grow_box(box, r, labels.shape)
-        own = labels[sl] == i
-        h = height[sl][own]
-        stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
-        grown = ndimage.binary_dilation(own, structure=ring)
-        adjacent[i] = {int(j) for j in np.unique(labels[sl][grown]) if j and j != i}
-    parent = {i: i for i in stats}
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
-    for i in sorted(stats, key=lambda i: stats[i][1]):
-        lo, hi = stats[i]
-        hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo]
-        if hosts:
-            parent[i] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
-    # a round object's lowest visible point can be well above its contact: relative to its top too
-    grounded = {i for i in stats if stats[i][0] < max(cfg.touch_height, cfg.touch_fraction * stats[i][1])}
-    frontier = list(grounded)
-    while frontier:
-        i = frontier.pop()
-        for j in adjacent[i]:
-            if j not in grounded:
-                grounded.add(j)
-                frontier.append(j)
-    lut = np.zeros(labels.max() + 1, np.int32)
-    roots = sorted({root(i) for i in stats if root(i) in grounded or i in grounded})
-    new_id = {r: n + 1 for n, r in enumerate(roots)}
-    for i in stats:
-        lut[i] = new_id.get(root(i), 0)
-    return lut[labels]
-
-
 # --------------------------------------------------------------------------- tracking
 
 
 class _Tracker:
-    """3D-overlap + Hungarian association of per-frame components to instances."""
+    """3D-overlap + Hungarian association of per-frame components to instances.
 
-    def __init__(self, T: int, cfg: SegmentConfig):
+    Per frame: (1) Hungarian on 3D overlap with each instance's points moved by its constant
+    velocity; (2) the components and instances left over, by centroid distance (an object
+    whose visible part changed shape); (3) a component still left that lies mostly on an
+    instance's predicted points is a second visible piece of it (an occluder cuts it in
+    two); (4) anything else starts an instance.
+    """
+
+    def __init__(self, cfg: SegmentConfig):
         self.cfg = cfg
-        self.T = T
         self.points: list[np.ndarray] = []  # last seen world points per track
         self.velocity: list[np.ndarray] = []
         self.last: list[int] = []
         self.frames: list[dict[int, np.ndarray]] = []  # t -> (h, w) bool mask
+        self.centroids: list[dict[int, np.ndarray]] = []  # t -> (3,) world centroid
         self.rng = np.random.default_rng(cfg.seed)
 
     def _sub(self, pts: np.ndarray) -> np.ndarray:
@@ -506,38 +269,86 @@ class _Tracker:
         from scipy.optimize import linear_sum_assignment
         from scipy.spatial import cKDTree
 
-        ids = [i for i in range(1, labels.max() + 1) if (labels == i).any()]
+        cfg = self.cfg
+        ids = [i for i in np.unique(labels) if i]
         comps = [self._sub(world[labels == i]) for i in ids]
-        cost = np.ones((len(comps), len(self.points)))
-        r = self.cfg.match_radius
-        for j, (pts, vel, last) in enumerate(zip(self.points, self.velocity, self.last)):
-            pred = pts + vel * (t - last)
+        n_c, n_t = len(comps), len(self.points)
+        near_c = np.zeros((n_c, n_t))  # share of the component on the instance's predicted points
+        near_t = np.zeros((n_c, n_t))
+        dist = np.full((n_c, n_t), np.inf)
+        r = cfg.match_radius
+        live = [j for j in range(n_t) if t - self.last[j] <= cfg.max_gap]
+        for j in live:
+            pred = self.points[j] + self.velocity[j] * (t - self.last[j])
             tree = cKDTree(pred)
             for i, cp in enumerate(comps):
-                if np.linalg.norm(cp.mean(0) - pred.mean(0)) > 0.5:
-                    continue  # far apart: skip the KD-tree query
-                near_c = (tree.query(cp, distance_upper_bound=r)[0] < r).mean()
-                near_t = (cKDTree(cp).query(pred, distance_upper_bound=r)[0] < r).mean()
-                cost[i, j] = 1.0 - max(near_c, near_t)
-        rows, cols = linear_sum_assignment(cost) if cost.size else ((), ())
-        matched = {}
-        for i, j in zip(rows, cols):
-            if 1.0 - cost[i, j] >= self.cfg.min_overlap:
-                matched[i] = j
+                dist[i, j] = np.linalg.norm(cp.mean(0) - pred.mean(0))
+                if dist[i, j] > 0.5:
+                    continue  # far apart: skip the KD-tree queries
+                near_c[i, j] = (tree.query(cp, distance_upper_bound=r)[0] < r).mean()
+                near_t[i, j] = (cKDTree(cp).query(pred, distance_upper_bound=r)[0] < r).mean()
+        overlap = np.maximum(near_c, near_t)
+        matched: dict[int, int] = {}
+        if n_c and live:
+            rows, cols = linear_sum_assignment(1.0 - overlap[:, live])
+            matched = {i: live[j] for i, j in zip(rows, cols) if overlap[i, live[j]] >= cfg.min_overlap}
+        free_c = [i for i in range(n_c) if i not in matched]
+        free_t = [j for j in live if j not in matched.values()]
+        if free_c and free_t:
+            sub = dist[np.ix_(free_c, free_t)]
+            rows, cols = linear_sum_assignment(np.where(np.isfinite(sub), sub, 1e6))
+            for i, j in zip(rows, cols):
+                if sub[i, j] < cfg.match_distance:
+                    matched[free_c[i]] = free_t[j]
         for i, (lab_id, cp) in enumerate(zip(ids, comps)):
             mask = labels == lab_id
             if i in matched:
                 j = matched[i]
                 dt = max(t - self.last[j], 1)
                 self.velocity[j] = (cp.mean(0) - self.points[j].mean(0)) / dt
-                self.points[j] = cp
-                self.last[j] = t
+                self.points[j], self.last[j] = cp, t
                 self.frames[j][t] = mask
+                self.centroids[j][t] = cp.mean(0)
+        for i, (lab_id, cp) in enumerate(zip(ids, comps)):
+            if i in matched:
+                continue
+            mask = labels == lab_id
+            host = int(np.argmax(near_c[i])) if n_t else -1
+            if host >= 0 and near_c[i, host] >= cfg.min_overlap:
+                # a second visible piece of an instance: add it to that instance's mask
+                self.frames[host][t] = self.frames[host].get(t, np.zeros_like(mask)) | mask
+                self.points[host] = self._sub(np.concatenate([self.points[host], cp])) if self.last[host] == t else cp
+                self.last[host] = t
+                continue
+            self.points.append(cp)
+            self.velocity.append(np.zeros(3))
+            self.last.append(t)
+            self.frames.append({t: mask})
+            self.centroids.append({t: cp.mean(0)})
+
+    def merged(self) -> list[dict[int, np.ndarray]]:
+        """Per-instance masks with broken tracks joined: one ends, another starts close by soon after."""
+        order = sorted(range(len(self.frames)), key=lambda j: min(self.frames[j]))
+        groups: list[list[int]] = []
+        for j in order:
+            start = min(self.frames[j])
+            for g in groups:
+                end = max(t for k in g for t in self.frames[k])
+                if not 0 < start - end <= self.cfg.max_gap:
+                    continue
+                last = next(self.centroids[k][end] for k in g if end in self.centroids[k])
+                if start in self.centroids[j] and np.linalg.norm(self.centroids[j][start] - last) < 2 * self.cfg.match_distance:
+                    g.append(j)
+                    break
             else:
-                self.points.append(cp)
-                self.velocity.append(np.zeros(3))
-                self.last.append(t)
-                self.frames.append({t: mask})
+                groups.append([j])
+        out = []
+        for g in groups:
+            frames: dict[int, np.ndarray] = {}
+            for k in g:
+                frames.update(self.frames[k])
+            out.append(frames)
+        return out
 
 
 def _upsample(mask: np.ndarray, stride: int, depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
@@ -566,7 +377,7 @@ def _name_tracks(seq, camera: Camera, masks_list: list[np.ndarray], up: np.ndarr
         rows, cols = np.nonzero(sel)
         z = frame.depth[rows, cols]
         cam = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        noun, desc = labeller(frame.color[rows, cols], _to_world(cam, camera, t), up)
+        noun, desc = labeller(frame.color[rows, cols], to_world(cam, camera, t), up)
         index = counts.get(noun, 0)
         counts[noun] = index + 1
         names.append((f"{noun}_{index}", desc))
@@ -575,7 +386,7 @@ def _name_tracks(seq, camera: Camera, masks_list: list[np.ndarray], up: np.ndarr
 
 def _default_up(camera: Camera) -> np.ndarray:
     """Without a support plane, 'up' is the image's up direction (-Y) of the first camera, in world."""
-    return camera.camera_to_world(0)[:3, :3] @ np.array([0.0, -1.0, 0.0])
+    return camera.camerato_world(0)[:3, :3] @ np.array([0.0, -1.0, 0.0])
 
 
 def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, labeller: Callable | None = None
@@ -604,8 +415,8 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         valid = depth > 0
         if exclude is not None:
             valid &= ~exclude[::s, ::s]
-        cam = _grid_points(depth, Ks)
-        return cam, _to_world(cam, camera, t), valid, frame
+        cam = grid_points(depth, Ks)
+        return cam, to_world(cam, camera, t), valid, frame
 
     if seq.has_masks:
         return _from_given_masks(seq, camera, cfg, keys, grid, labeller)
@@ -613,7 +424,7 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     planes, support = find_planes(key_frames, camera, keys, cfg)
     if support is None:
         return Decomposition([], planes, None, ["no support plane (table, floor) was found in the keyframes"])
-    tracker = _Tracker(T, cfg)
+    tracker = _Tracker(cfg)
     min_pixels = max(4, cfg.tau_area // (4 * s * s))
     for t in progress(range(T), "segmentation", total=T):
         cam, world, valid, frame = grid(t)
@@ -621,7 +432,7 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         tracker.update(t, labels, world)
     min_frames = max(1, int(np.ceil(cfg.min_frames_share * T)))
     kept, dropped = [], []
-    for j, frames in enumerate(tracker.frames):
+    for j, frames in enumerate(tracker.merged()):
         masks = np.zeros((T, H, W), bool)
         for t, m in frames.items():
             masks[t] = _upsample(m, s, seq[t].depth, cfg)

@@ -6,15 +6,18 @@ the *model* (the reconstructed mesh; only what faces the camera under the predic
 ICP (Open3D): a coarse point-to-plane pass, then fine passes.
 
 - The fine passes register against the model *rendered* through the observation's own pixels
-  (Open3D ray casting): sampled the same way, the two clouds' centroids differ by the pose
-  error, which pins sliding along flat faces (point-to-plane ICP is blind to it).
+  (Open3D ray casting). Motions point-to-plane ICP cannot observe are handled explicitly
+  (the near-null space of its normal equations): sliding along flat faces is fixed from the
+  two clouds' centroids (sampled the same way, they differ by the pose error), and the spin
+  of a rotationally symmetric object keeps the prediction instead of drifting. This is what
+  the paper's "coloured ICP where geometry is weak" is for; it needs texture, this does not.
 - At the anchor frame the pose comes from the mesh stage (the mesh was built there); ICP only
   scores it.
 - From the anchor we track forwards and backwards (eq. 8), each frame starting from a
   constant-velocity prediction of the previous two poses.
 - When tracking fails (ICP fitness below ``min_fitness`` or rmse above ``max_rmse``) the
   frame is re-registered globally: FPFH features + RANSAC (Open3D) against the whole model,
-  refined by ICP; the better of the two results is kept, and the frame is listed in
+  refined by ICP; the best result (near-ties: the one closest to the prediction) is kept, and the frame is listed in
   ``TrackResult.reregistered``.
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
@@ -131,7 +134,8 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
         guess = prev if len(past) < 2 else prev @ invert_se3(poses[past[-2]]) @ prev
         E = camera.world_to_camera[t]
         T_cam, fit, err = reg.icp(obs, E @ guess)
-        if fit < config.min_fitness or err > config.max_rmse:
+        lost = fit < config.min_fitness or err > config.max_rmse
+        if lost:
             rereg.append(t)
             candidates = [(T_cam, fit, err)]
             for start in (E @ prev, reg.global_registration(obs)):
@@ -141,11 +145,11 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
         poses[t] = invert_se3(E) @ T_cam
         _orthonormalize(poses[t])
         fitness[t], rmse[t] = fit, err
-        if t in rereg:  # the motion broke: do not extrapolate across it
+        if lost:  # the motion broke: do not extrapolate across it
             history[step] = [t]
         else:
             past.append(t)
-    return TrackResult(poses, fitness, rmse, sorted(rereg))
+    return TrackResult(poses, fitness, rmse, sorted(rereg))  # backward frames were appended after forward ones
 
 
 def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -243,7 +247,7 @@ class _Registrar:
         is_eroded = False
         if cfg.mask_erosion_px > 0:
             eroded = self.cv2.erode(mask, np.ones((2 * cfg.mask_erosion_px + 1,) * 2, np.uint8))
-            if eroded.sum() >= cfg.min_observed:  # small or thin objects keep their full mask
+            if eroded.sum() >= max(cfg.min_observed, mask.sum() // 2):  # thin objects keep their full mask
                 mask, is_eroded = eroded, True
         stride = max(1, int(np.sqrt(mask.sum() / cfg.max_points)))
         depth = seq[t].depth

@@ -27,4 +27,4 @@ def generate(out_dir, config: SynthConfig | None = None) -> Path:
     """
     config = config or SynthConfig()
     scene = compose(config)
-    return render(scene, out_dir, shadows=config.shadows, multisample=config.multisample)
+    return render(scene, out_dir, shadows=config.shadows, multisample=config.multisample, textures=config.textures)

@@ -115,15 +115,17 @@ def _animate(assets, rest, support, tracks, motions, config: SynthConfig, rng, m
     if not candidates:
         raise SimulationError("a rigid scene needs an object that is not part of a stack; use more objects")
     k = min(draw(config.n_movers, rng), len(candidates))
-    movers = [int(i) for i in rng.choice(candidates, size=k, replace=False)]
-    kinds = [str(rng.choice(list(config.trajectories))) for _ in movers]
+    kinds = [str(rng.choice(list(config.trajectories))) for _ in range(k)]
     xy = np.array([p[:2, 3] for p in rest])
     centre = xy.mean(axis=0)
     radius = float(max(np.hypot(*(xy[i] - centre)) + footprint(assets[i]) for i in range(len(assets)))) + 0.15
+    # random order, but objects on the edge of the group first: they have room to move
+    order = rng.permutation(candidates)
+    order = sorted((int(i) for i in order), key=lambda i: -round(float(np.hypot(*(xy[i] - centre))), 2))
     hulls = HullDistance([a.mesh for a in assets])
-    paths = plan_movers(rest, movers, kinds, hulls, n_frames=config.n_frames, fps=config.fps, rng=rng, centre=centre, radius=radius)
-    for i, kind in zip(movers, kinds):
-        tracks[i] = paths[i]
+    paths = plan_movers(rest, order, kinds, hulls, n_frames=config.n_frames, fps=config.fps, rng=rng, centre=centre, radius=radius)
+    for (i, poses), kind in zip(paths.items(), kinds):
+        tracks[i] = poses
         motions[i] = Motion.RIGID
         meta["trajectories"][i] = kind
     return tracks, motions

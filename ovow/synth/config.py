@@ -68,6 +68,8 @@ class SynthConfig:
     """render shadow maps (slower; off: no cast shadows)"""
     multisample: bool = False
     """anti-alias RGB (slower; off: jagged silhouettes; depth and masks are never blended)"""
+    textures: bool = True
+    """draw a procedural checker-and-speckle pattern in each rigid object's colour, so RGB shows its rotation"""
 
     def __post_init__(self):
         problems = []

@@ -155,9 +155,11 @@ def _chain(assets, order, poses, hulls, rng, gap, *, chained: bool, reserved) ->
     poses[first] = rest_pose(assets[first], start, rng.uniform(0, 2 * np.pi))
     heading = rng.uniform(0, 2 * np.pi)
     for k, i in enumerate(order[1:], 1):
-        for _ in range(TRIES):
+        for attempt in range(TRIES):
+            # a row keeps its heading; if that is blocked (by the reserved disc, say) any direction will do
+            keep = chained and attempt < TRIES // 2
             anchor = order[k - 1] if chained else order[int(rng.integers(0, k))]
-            theta = heading + rng.uniform(-0.5, 0.5) if chained else rng.uniform(0, 2 * np.pi)
+            theta = heading + rng.uniform(-0.5, 0.5) if keep else rng.uniform(0, 2 * np.pi)
             yaw, g = rng.uniform(0, 2 * np.pi), rng.uniform(*gap)
             direction = np.array([np.cos(theta), np.sin(theta)])
             centre = poses[anchor][:2, 3]

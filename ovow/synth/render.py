@@ -12,7 +12,8 @@ Output (the RGB-D layout of DESIGN.md, plus the ground truth)::
 Static and rigid instances are mesh geoms on mocap bodies moved to ``poses[t]``;
 deformable ones are surface flexes (dim 2) whose vertices are set to the frame's world
 vertices, so what is drawn is exactly the ground-truth geometry. Each instance is drawn
-in one colour (the mean of its vertex colours); texture images are not drawn.
+in its colour (the mean of its vertex colours), rigid ones with a procedural cube-mapped
+pattern in shades of it (``textures=True``); texture images in the scene are not drawn.
 
 Speed: shadows and multisampling are off by default (``<quality shadowsize="0"
 offsamples="0"/>``, 3-5x faster on software GL). The cost in realism: no cast shadows,
@@ -65,8 +66,29 @@ def _colour(inst) -> list[float]:
     return (rgba / 255.0).tolist()
 
 
-def build_model(scene: Scene, *, shadows: bool = False, multisample: bool = False):
-    """The MuJoCo model that draws ``scene``: (model, geom id -> instance, flex id -> instance)."""
+def _pattern(spec, name: str, rgba: list[float]) -> str:
+    """A material ``name``: a cube-mapped checker in two shades of ``rgba`` with light speckles.
+
+    Cube textures need no texture coordinates (MuJoCo shrink-wraps them around the
+    object), so every mesh gets surface detail that moves with it, which photometric
+    trackers and matchers need, while its mean colour stays the instance's colour.
+    """
+    mujoco = import_mujoco(render=True)
+    base = np.asarray(rgba[:3])
+    spec.add_texture(name=name, type=mujoco.mjtTexture.mjTEXTURE_CUBE, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     width=64, height=64, rgb1=np.clip(base * 1.1, 0, 1).tolist(), rgb2=(base * 0.7).tolist(),
+                     mark=mujoco.mjtMark.mjMARK_RANDOM, markrgb=np.clip(base * 0.5 + 0.5, 0, 1).tolist(), random=0.04)
+    material = spec.add_material(name=name, specular=0.3, shininess=0.3)
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = name
+    return name
+
+
+def build_model(scene: Scene, *, shadows: bool = False, multisample: bool = False, textures: bool = True):
+    """The MuJoCo model that draws ``scene``: (model, geom id -> instance, flex id -> instance).
+
+    With ``textures`` rigid and static meshes carry a procedural pattern in their colour
+    (see :func:`_pattern`); soft surfaces are drawn plain.
+    """
     mujoco = import_mujoco(render=True)
     W, H = scene.camera.width, scene.camera.height
     spec = mujoco.MjSpec()
@@ -112,8 +134,11 @@ def build_model(scene: Scene, *, shadows: bool = False, multisample: bool = Fals
         else:
             spec.add_mesh(name=f"i{k}", uservert=inst.mesh.vertices.ravel().tolist(), userface=inst.mesh.faces.ravel().tolist())
             body = spec.worldbody.add_body(name=f"i{k}", mocap=True)
-            body.add_geom(name=f"i{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"i{k}", rgba=_colour(inst),
-                          contype=0, conaffinity=0)
+            geom = body.add_geom(name=f"i{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"i{k}", rgba=_colour(inst),
+                                 contype=0, conaffinity=0)
+            if textures:
+                geom.material = _pattern(spec, f"i{k}", _colour(inst))
+                geom.rgba = [1.0, 1.0, 1.0, 1.0]  # the material's texture carries the colour
             geom_owner[f"i{k}"] = k
     model = compile_spec(spec, "render model")
     geom_lut = np.zeros(model.ngeom + 1, np.int32)
@@ -232,9 +257,9 @@ class _Offscreen:
         self.gl.free()
 
 
-def render_frames(scene: Scene, *, shadows: bool = False, multisample: bool = False):
+def render_frames(scene: Scene, *, shadows: bool = False, multisample: bool = False, textures: bool = True):
     """Yield ``(t, rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = nothing), mask (H, W) int32)`` per frame."""
-    model, geom_lut, flex_lut = build_model(scene, shadows=shadows, multisample=multisample)
+    model, geom_lut, flex_lut = build_model(scene, shadows=shadows, multisample=multisample, textures=textures)
     poser = _FramePoser(scene, model)
     camera = _Offscreen(model, scene.camera.width, scene.camera.height)
     try:
@@ -254,7 +279,8 @@ def render_frames(scene: Scene, *, shadows: bool = False, multisample: bool = Fa
         camera.close()
 
 
-def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = False, write_gt: bool = True) -> Path:
+def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = False, textures: bool = True,
+           write_gt: bool = True) -> Path:
     """Render every frame of ``scene`` into an RGB-D sequence folder ``out_dir`` (atomic).
 
     Parameters
@@ -262,6 +288,7 @@ def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = 
     scene : the scene to film; its camera gives K (square pixels, centred principal point) and poses
     out_dir : folder to create (must not exist or be empty)
     shadows, multisample : realism switches, off for speed (see the module docstring)
+    textures : draw a procedural pattern in each rigid object's colour (else plain colour)
     write_gt : also write the scene bundle to ``out_dir/gt``
 
     Returns
@@ -284,7 +311,7 @@ def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = 
         pending = []
         # PNG encoding releases the GIL: overlap it with rendering the next frame
         with ThreadPoolExecutor(max_workers=2) as pool:
-            frames = render_frames(scene, shadows=shadows, multisample=multisample)
+            frames = render_frames(scene, shadows=shadows, multisample=multisample, textures=textures)
             for t, rgb, depth, mask in progress(frames, "synth: render", total=scene.n_frames):
                 name = f"{t:06d}.png"
                 mm = np.round(depth / DEPTH_SCALE)
@@ -307,7 +334,7 @@ def render(scene: Scene, out_dir, *, shadows: bool = False, multisample: bool = 
             "n_frames": scene.n_frames,
             "generator": scene.meta.get("source", "ovow.synth.render"),
             "seed": scene.meta.get("seed"),
-            "render": {"shadows": shadows, "multisample": multisample, "renderer": "mujoco"},
+            "render": {"shadows": shadows, "multisample": multisample, "textures": textures, "renderer": "mujoco"},
             "ground_truth": "gt" if write_gt else None,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -5,6 +5,10 @@ A mover slides on its support plane: its pose at frame t is its settled pose tur
 and its contact with the ground never change. Paths ease in and out (smoothstep) so
 velocities start and end at zero, like an object pushed and let go. A path is kept only
 if the mover's hull never overlaps another object's deeper than at the start.
+
+Each path function takes ``(n_frames, fps, rng, scale, away)`` (``scale`` shrinks the
+path after failed tries, ``away`` is the heading in radians that leads out of the group)
+and returns offsets ``xy`` (T, 2) metres and turns ``yaw`` (T,) radians, both zero at frame 0.
 """
 
 from __future__ import annotations
@@ -26,19 +30,19 @@ def _ease(n_frames: int) -> np.ndarray:
     return u * u * (3.0 - 2.0 * u)
 
 
-def linear(n_frames: int, fps: float, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """A straight push of 8-20 cm with a 20-85 degree turn."""
+def linear(n_frames: int, fps: float, rng: np.random.Generator, scale: float, away: float) -> tuple[np.ndarray, np.ndarray]:
+    """A straight push of 8-20 cm with a 20-85 degree turn, heading within 60 degrees of ``away`` (rad)."""
     s = _ease(n_frames)
-    theta = rng.uniform(0, 2 * np.pi)
+    theta = away + rng.uniform(-np.pi / 3, np.pi / 3)
     length = rng.uniform(0.08, 0.2) * scale
     turn = rng.choice([-1, 1]) * rng.uniform(0.35, 1.5) * scale
     return length * s[:, None] * np.array([np.cos(theta), np.sin(theta)]), turn * s
 
 
-def circular(n_frames: int, fps: float, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """An arc of 60-170 degrees about a centre 6-15 cm away; the object turns with the arc."""
+def circular(n_frames: int, fps: float, rng: np.random.Generator, scale: float, away: float) -> tuple[np.ndarray, np.ndarray]:
+    """An arc of 60-170 degrees about a centre 6-15 cm away, on the ``away`` side; the object turns with the arc."""
     s = _ease(n_frames)
-    rho, phi = rng.uniform(0.06, 0.15), rng.uniform(0, 2 * np.pi)
+    rho, phi = rng.uniform(0.06, 0.15), away + rng.uniform(-np.pi / 2, np.pi / 2)
     sweep = rng.choice([-1, 1]) * rng.uniform(np.radians(60), np.radians(170)) * scale
     centre = rho * np.array([np.cos(phi), np.sin(phi)])
     angle = sweep * s
@@ -48,14 +52,14 @@ def circular(n_frames: int, fps: float, rng: np.random.Generator, scale: float) 
     return xy, angle
 
 
-def random_walk(n_frames: int, fps: float, rng: np.random.Generator, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Constant speed (4-10 cm/s) with a smoothly wandering heading; the object faces its heading."""
+def random_walk(n_frames: int, fps: float, rng: np.random.Generator, scale: float, away: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constant speed (4-10 cm/s) with a smoothly wandering heading that starts near ``away``; the object turns with it."""
     from scipy.ndimage import gaussian_filter1d
 
     dt = 1.0 / fps
     speed = rng.uniform(0.04, 0.1) * scale
     turn_rate = gaussian_filter1d(rng.normal(0.0, 6.0, n_frames), sigma=max(n_frames / 12, 1.0))
-    heading = rng.uniform(0, 2 * np.pi) + np.cumsum(turn_rate) * dt
+    heading = away + rng.uniform(-np.pi / 3, np.pi / 3) + np.cumsum(turn_rate) * dt
     step = speed * dt * np.stack([np.cos(heading), np.sin(heading)], axis=1)
     step[0] = 0.0
     return np.cumsum(step, axis=0), heading - heading[0]
@@ -73,39 +77,55 @@ def apply_path(rest: np.ndarray, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return out
 
 
-def plan_movers(rest: list[np.ndarray], movers: list[int], kinds: list[str], hulls: HullDistance, *, n_frames: int,
+def plan_movers(rest: list[np.ndarray], candidates: list[int], kinds: list[str], hulls: HullDistance, *, n_frames: int,
                 fps: float, rng: np.random.Generator, centre: np.ndarray, radius: float) -> dict[int, np.ndarray]:
-    """Collision-free paths for ``movers`` (indices into ``rest``), one trajectory kind each.
+    """Collision-free paths for ``len(kinds)`` movers picked from ``candidates`` (indices into ``rest``).
+
+    Candidates are tried in order (a mover boxed in by its neighbours is skipped), and
+    paths head away from ``centre`` so that movers leave a cluster rather than push into it.
 
     Parameters
     ----------
     rest : list of (4, 4) settled poses, object-to-world
+    candidates : object indices that may move, in order of preference
+    kinds : one trajectory kind per mover ("linear", "circular", "random-walk")
     hulls : hull distances of the same objects
     centre : (2,) and radius : the disc (m) movers stay inside, so the camera frames them
 
     Returns
     -------
-    {index: (T, 4, 4) poses}
+    {index: (T, 4, 4) poses}, one entry per kind
     """
     tracks: dict[int, np.ndarray] = {}
-    n = len(rest)
-    for mover, kind in zip(movers, kinds):
-        others = [j for j in range(n) if j != mover]
-        for attempt in range(TRIES):
-            scale = 0.8 ** (attempt // 8)
-            xy, yaw = PATHS[kind](n_frames, fps, rng, scale)
-            poses = apply_path(rest[mover], xy, yaw)
-            if np.hypot(*(poses[:, :2, 3] - centre).T).max() > radius:
-                continue
-            if _free(mover, poses, others, rest, tracks, hulls):
+    pool = list(candidates)
+    for kind in kinds:
+        for mover in list(pool):
+            poses = _plan_one(mover, kind, rest, tracks, hulls, n_frames, fps, rng, centre, radius)
+            if poses is not None:
                 tracks[mover] = poses
+                pool.remove(mover)
                 break
         else:
             raise SimulationError(
-                f"no collision-free {kind} path found for a mover after {TRIES} tries; "
+                f"no collision-free {kind} path found for any mover after {TRIES} tries each; "
                 "try another seed, fewer objects or the 'spread' layout"
             )
     return tracks
+
+
+def _plan_one(mover, kind, rest, tracks, hulls, n_frames, fps, rng, centre, radius) -> np.ndarray | None:
+    others = [j for j in range(len(rest)) if j != mover]
+    offset = rest[mover][:2, 3] - centre
+    away = float(np.arctan2(offset[1], offset[0])) if np.hypot(*offset) > 1e-6 else float(rng.uniform(0, 2 * np.pi))
+    for attempt in range(TRIES):
+        scale = 0.8 ** (attempt // 8)
+        xy, yaw = PATHS[kind](n_frames, fps, rng, scale, away)
+        poses = apply_path(rest[mover], xy, yaw)
+        if np.hypot(*(poses[:, :2, 3] - centre).T).max() > radius:
+            continue
+        if _free(mover, poses, others, rest, tracks, hulls):
+            return poses
+    return None
 
 
 def _free(mover, poses, others, rest, tracks, hulls: HullDistance) -> bool:

@@ -1,0 +1,294 @@
+"""Per-frame object components on the organised point grid (the core of :mod:`ovow.recon.segment`).
+
+One subsampled RGB-D frame in, an id image out: pixels above the support and inside its
+extent, split where neighbours jump in depth or fold into a concave crease (two objects
+meeting), split again where two coherent colour regions meet at a concave seam, then
+parts of one object joined (a cup's inner wall, a tray's floor inside its rim) and
+components that rest on nothing dropped.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ovow.errors import require
+from ovow.scene import Camera
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from ovow.recon.segment import Plane, SegmentConfig
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def grid_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(h, w, 3) camera-frame points of a (subsampled) depth map with intrinsics K; z = 0 where invalid."""
+    h, w = depth.shape
+    u = (np.arange(w) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h) - K[1, 2]) / K[1, 1]
+    return np.stack([u[None, :] * depth, v[:, None] * depth, depth], axis=-1)
+
+
+def to_world(points: np.ndarray, camera: Camera, t: int) -> np.ndarray:
+    c2w = camera.camera_to_world(t)
+    return points @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis (much faster than ``(a * b).sum(-1)`` for 3-vectors)."""
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _normals(cam_pts: np.ndarray, valid: np.ndarray, k: int, edges: np.ndarray) -> np.ndarray:
+    """(h, w, 3) unit normals from central differences over +-k pixels, facing the camera.
+
+    Sensor depth is quantised and noisy: depth is median-filtered first and the normals
+    smoothed after, or every pixel looks like a crease.
+    """
+    cv2 = require("cv2", "surface normals", "opencv-python-headless")
+    z = cam_pts[..., 2].astype(np.float32)
+    zs = cv2.medianBlur(z, 5).astype(np.float64)
+    zs = np.where(valid & (zs > 0), zs, z)
+    p = cam_pts * (zs / np.where(z > 0, z, 1.0))[..., None]
+    du = np.zeros_like(p)
+    dv = np.zeros_like(p)
+    du[:, k:-k] = p[:, 2 * k:] - p[:, : -2 * k]
+    dv[k:-k] = p[2 * k:] - p[: -2 * k]
+    n = np.cross(du, dv)
+    norm = np.sqrt(_dot(n, n))[..., None]
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
+    n[_dot(n, p) > 0] *= -1.0  # towards the camera
+    n = cv2.GaussianBlur(n.astype(np.float32), (0, 0), 1.0).astype(np.float64)
+    norm = np.sqrt(_dot(n, n))[..., None]
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 1e-12)
+    # differences across a silhouette mix two surfaces: no normal within k pixels of a depth jump
+    ok = valid & ~cv2.dilate(edges.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
+    ok[:, :k] = ok[:, -k:] = ok[:k] = ok[-k:] = False
+    n[~ok] = 0.0
+    return n
+
+
+def _crease(cam_pts: np.ndarray, normals: np.ndarray, k: int, cos_tol: float, min_length: int) -> np.ndarray:
+    """(h, w) bool: pixels on a concave crease (normals across +-k pixels bend towards each other)."""
+    out = np.zeros(normals.shape[:2], bool)
+    for axis in (0, 1):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis] = slice(0, -2 * k)
+        b[axis] = slice(2 * k, None)
+        na, nb = normals[tuple(a)], normals[tuple(b)]
+        d = cam_pts[tuple(b)] - cam_pts[tuple(a)]
+        dn = _dot(d, d)
+        both = (na[..., 2] != 0) & (nb[..., 2] != 0) & (dn > 1e-18)
+        concave = _dot(nb - na, d) < 0
+        bent = _dot(na, nb) < cos_tol
+        hit = both & concave & bent
+        mid = [slice(None)] * 2
+        mid[axis] = slice(k, -k)
+        out[tuple(mid)] |= hit
+    # a crease between two objects is a line; isolated specks are sensor noise
+    from scipy import ndimage
+
+    labels, count = ndimage.label(out, structure=np.ones((3, 3)))
+    if count:
+        sizes = np.bincount(labels.ravel())
+        out &= sizes[labels] >= min_length
+    return out
+
+
+def _jumps(depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
+    """(h, w) bool: pixels with a 4-neighbour farther in depth than the jump tolerance."""
+    tol = cfg.jump + cfg.jump_rel * depth
+    out = np.zeros(depth.shape, bool)
+    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
+    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
+    out[1:] |= dy
+    out[:-1] |= dy
+    out[:, 1:] |= dx
+    out[:, :-1] |= dx
+    return out
+
+
+def _lab(color: np.ndarray) -> np.ndarray:
+    cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
+    return cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2LAB).astype(np.float32) * [100 / 255, 1, 1] - [
+        0, 128, 128]
+
+
+# --------------------------------------------------------------------------- per-frame components
+
+
+def _object_pixels(world: np.ndarray, valid: np.ndarray, depth: np.ndarray, planes: list[Plane], support: Plane,
+                   cfg: SegmentConfig) -> np.ndarray:
+    """(h, w) bool: pixels above the support, inside its extent, on and under no plane."""
+    flat = world.reshape(-1, 3)
+    tol = (cfg.tau_plane + cfg.tau_plane_rel * depth).reshape(-1)
+    keep = valid.reshape(-1).copy()
+    for plane in planes:
+        dist = plane.distance(flat)
+        inside = plane.inside(flat)
+        keep &= ~(inside & (dist < tol))  # on the plane or under it (table legs, floor under the table)
+    h = support.distance(flat)
+    keep &= (h < cfg.max_height) & support.inside(flat)
+    return keep.reshape(valid.shape)
+
+
+def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
+                     ) -> list[np.ndarray]:
+    """Split one component mask in two when its colours form two distinct, coherent regions."""
+    # lightness counts half: shading makes one object light and dark, chroma tells two objects apart
+    pix = lab[comp] * np.array([0.5, 1.0, 1.0])
+    if len(pix) < 40:
+        return [comp]
+    # 2-means, started from the median colour and the pixel farthest from it
+    med = np.median(pix, axis=0)
+    centres = np.stack([med, pix[np.argmax(((pix - med) ** 2).sum(-1))]])
+    for _ in range(8):
+        assign = np.argmin(((pix[:, None, :] - centres[None]) ** 2).sum(-1), axis=1)
+        if assign.min() == assign.max():
+            return [comp]
+        centres = np.stack([pix[assign == j].mean(axis=0) for j in (0, 1)])
+    if np.linalg.norm(centres[0] - centres[1]) < cfg.colour_split_delta:
+        return [comp]
+    parts = []
+    for j in (0, 1):
+        m = np.zeros_like(comp)
+        m[comp] = assign == j
+        labels, count = ndimage.label(m)
+        if count == 0:
+            return [comp]
+        sizes = np.bincount(labels.ravel())[1:]
+        if sizes.max() < cfg.colour_coherence * m.sum():
+            return [comp]  # scattered (print, texture): one object with a pattern
+        parts.append(labels == 1 + np.argmax(sizes))
+    # only a concave seam (one object meeting another) splits; a convex or flat one (the rim of
+    # a can, the printed face of a box) joins parts of one object
+    grow = [ndimage.binary_dilation(p, iterations=2) for p in parts]
+    side = [grow[1] & parts[0], grow[0] & parts[1]]
+    if min(x.sum() for x in side) < 3:
+        return [comp]
+    has_normal = [x & (normals[..., 2] != 0) for x in side]
+    if min(h.sum() / x.sum() for h, x in zip(has_normal, side)) < 0.3:
+        return parts  # the parts meet at a depth edge (no normals there): two surfaces, two objects
+    n = [normals[h].mean(axis=0) for h in has_normal]
+    c = [points[h].mean(axis=0) for h in has_normal]
+    bend = np.degrees(np.arccos(np.clip(n[0] @ n[1] / (np.linalg.norm(n[0]) * np.linalg.norm(n[1]) + 1e-12), -1, 1)))
+    if (n[1] - n[0]) @ (c[1] - c[0]) >= 0 or bend < cfg.colour_crease_deg:
+        return [comp]
+    return parts
+
+
+def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, valid: np.ndarray,
+                     planes: list[Plane], support: Plane, min_pixels: int, cfg: SegmentConfig) -> np.ndarray:
+    """(h, w) int32 component ids (0 = background) of one subsampled frame."""
+    from scipy import ndimage
+
+    depth = cam_pts[..., 2]
+    obj = _object_pixels(world, valid, depth, planes, support, cfg)
+    # flat parts enclosed by an object (a tray's floor, a cup's bottom) sit at the support's
+    # height and were taken for it; the support never shows through the middle of an object
+    obj = ndimage.binary_fill_holes(obj) & valid
+    k = cfg.normal_window
+    jumps = _jumps(np.where(valid, depth, 0.0), cfg)
+    normals = _normals(cam_pts, valid, k, jumps)
+    cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
+    core, count = ndimage.label(obj & ~cut)
+    if count == 0:
+        return np.zeros(obj.shape, np.int32)
+    sizes = np.bincount(core.ravel())
+    small = sizes < min_pixels
+    small[0] = True
+    core[small[core]] = 0
+    lab = _lab(color)
+    out = np.zeros(obj.shape, np.int32)
+    n_out = 0
+    boxes = ndimage.find_objects(core)
+    for i in np.flatnonzero(~small):
+        sl = _grow_box(boxes[i - 1], 3, obj.shape)
+        for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], cfg, ndimage):
+            n_out += 1
+            out[sl][part] = n_out
+    if n_out == 0:
+        return out
+    # pixels on cuts and small specks join the nearest component when depth agrees
+    rest = obj & (out == 0)
+    if rest.any():
+        dist, (ri, ci) = ndimage.distance_transform_edt(out == 0, return_indices=True)
+        agree = np.abs(depth - depth[ri, ci]) < cfg.jump + cfg.jump_rel * depth
+        take = rest & agree & (dist <= 2 * k + 1)
+        out[take] = out[ri, ci][take]
+    height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)
+    on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
+    return _merge_and_ground(out, height, on_support, cfg, ndimage)
+
+
+def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """A ``find_objects`` box grown by ``r`` pixels, clipped to the image."""
+    return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
+
+
+def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.ndarray, cfg: SegmentConfig, ndimage
+                      ) -> np.ndarray:
+    """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
+
+    A part that touches another in the image, reaches no higher than it and does not reach
+    down as far is seen *inside* it (a cup's inner wall, a lid): one object; so is a part
+    whose surroundings are mostly other parts (a tray's floor within its rim). A stacked
+    object reaches higher than the one below it and stays separate. A component rests on the
+    support when its lowest points are near the support's height *and* it borders visible
+    support pixels in the image; components that neither rest nor touch (through others)
+    one that does float: background (a chair back at table height behind the table).
+    """
+    boxes = ndimage.find_objects(labels)
+    if not boxes:
+        return labels
+    r = cfg.normal_window + 2  # reaches across the cut lines between two parts
+    ring = np.ones((2 * r + 1,) * 2, bool)
+    stats, adjacent, borders, enclosed = {}, {}, {}, {}
+    for i, box in enumerate(boxes, 1):
+        if box is None:
+            continue
+        sl = _grow_box(box, r, labels.shape)
+        own = labels[sl] == i
+        h = height[sl][own]
+        stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
+        grown = ndimage.binary_dilation(own, structure=ring)
+        adjacent[i] = {int(j) for j in np.unique(labels[sl][grown]) if j and j != i}
+        ring_px = grown & ~own
+        enclosed[i] = (labels[sl][ring_px] > 0).mean() >= cfg.enclosed_share if ring_px.any() else False
+        borders[i] = int((grown & on_support[sl]).sum()) >= cfg.min_support_contact
+    parent = {i: i for i in stats}
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in sorted(stats, key=lambda i: stats[i][1]):
+        lo, hi = stats[i]
+        hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo]
+        if hosts:
+            parent[root(i)] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
+    for i in stats:
+        if enclosed[i]:  # a part surrounded by others (a tray's floor inside its rim pieces) joins them all
+            for j in adjacent[i]:
+                if root(j) != root(i):
+                    parent[root(j)] = root(i)
+    # a round object's lowest visible point can be well above its contact: relative to its top too
+    reach = {i: max(cfg.touch_height, min(cfg.touch_fraction * stats[i][1], cfg.touch_max)) for i in stats}
+    grounded = {i for i in stats if stats[i][0] < reach[i] and borders[i]}
+    frontier = list(grounded)
+    while frontier:
+        i = frontier.pop()
+        for j in adjacent[i]:
+            if j not in grounded:
+                grounded.add(j)
+                frontier.append(j)
+    lut = np.zeros(labels.max() + 1, np.int32)
+    roots = sorted({root(i) for i in stats if root(i) in grounded or i in grounded})
+    new_id = {r: n + 1 for n, r in enumerate(roots)}
+    for i in stats:
+        lut[i] = new_id.get(root(i), 0)
+    return lut[labels]

@@ -1,0 +1,77 @@
+"""The real single RGB-D frames in shared/data/real-tabletop: objects found, table as ground, stable.
+
+Counts are approximate by eye (shared/data/README.md); the checks allow what the CPU
+segmenter is known to miss (touching or stacked objects it joins) and nothing absurd.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ovow
+from ovow.recon.camera import track_camera
+from ovow.recon.segment import decompose
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real-tabletop"
+if not DATA.is_dir():  # the working tree may sit elsewhere; the data folder is fixed
+    DATA = Path("/work/shared/data/real-tabletop")
+
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data not present")
+
+#: scene -> (approximate count from the README, fewest accepted, most accepted)
+COUNTS = {"scene0": (10, 8, 12), "scene2": (9, 5, 10), "scene4": (4, 4, 5), "scene5": (3, 3, 4)}
+
+
+@pytest.mark.parametrize("name", sorted(COUNTS))
+def test_objects_found(name):
+    seq = ovow.open_sequence(DATA / name)
+    camera = track_camera(seq).camera
+    dec = decompose(seq, camera)
+    _, lo, hi = COUNTS[name]
+    assert lo <= len(dec.tracks) <= hi, [t.label for t in dec.tracks]
+    assert len({t.label for t in dec.tracks}) == len(dec.tracks)
+    # every instance sits on the support plane (the table), above it
+    K = seq.K
+    depth = seq[0].depth
+    for tr in dec.tracks:
+        r, c = np.nonzero(tr.masks[0])
+        z = depth[r, c]
+        pts = np.stack([(c - K[0, 2]) / K[0, 0] * z, (r - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        h = dec.support.distance(pts)
+        assert np.percentile(h, 50) > 0 and np.percentile(h, 3) < 0.1, tr.label
+
+
+def test_chair_behind_the_table_is_not_an_object():
+    seq = ovow.open_sequence(DATA / "scene4")
+    dec = decompose(seq, track_camera(seq).camera)
+    # the chair fills the top right of the image (rows < 150, columns 280..620): no large instance there
+    for tr in dec.tracks:
+        r, c = np.nonzero(tr.masks[0])
+        in_chair = ((r < 150) & (c > 280)).mean()
+        assert not (in_chair > 0.5 and len(r) > 5000), tr.label
+
+
+def test_floor_is_not_the_support_in_scene5():
+    seq = ovow.open_sequence(DATA / "scene5")
+    dec = decompose(seq, track_camera(seq).camera)
+    assert len(dec.planes) >= 2  # table top and floor
+    centre = np.zeros((1, 3))  # camera 0 = world
+    assert dec.support is min(dec.planes, key=lambda p: abs(p.distance(centre)[0]))
+    # the table legs stand on the floor under the table: not objects
+    for tr in dec.tracks:
+        r, _ = np.nonzero(tr.masks[0])
+        assert r.mean() < 400, tr.label
+
+
+@pytest.mark.slow
+def test_real_scene_reconstructs_assembles_and_stays_still(tmp_path, monkeypatch):
+    monkeypatch.setenv("OVOW_CACHE", str(tmp_path / "cache"))
+    scene = ovow.reconstruct(DATA / "scene4")
+    assert 4 <= len(scene.instances) <= 5
+    assert scene.ground.is_aligned
+    assert all(inst.mesh.watertight for inst in scene.instances)
+    report = ovow.verify(scene, seconds=1.0, collision="hull")
+    assert report.stable, report
