@@ -169,7 +169,13 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
     """(N, T) corrections along +Z and the per-object record of what changed."""
     n, T = len(scene.instances), scene.n_frames
     eps, tau = config.eps * diagonal, config.tau_contact * diagonal
-    kw = dict(p_bot=config.p_bot, eps=eps, tau=tau, n_asm=config.n_asm, min_normal_z=config.support_min_normal_z)
+    kw = dict(
+        p_bot=config.p_bot,
+        eps=eps,
+        tau=tau,
+        n_asm=config.n_asm,
+        min_normal_z=config.support_min_normal_z,
+    )
     static = [i for i, inst in enumerate(scene.instances) if inst.motion == Motion.STATIC]
     movers = [i for i in range(n) if i not in static]
     cap = config.delta_max * diagonal

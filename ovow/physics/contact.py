@@ -67,7 +67,7 @@ class ContactCloud:
         return np.concatenate([vertices, samples]), np.concatenate([vn, fn[self._face]])
 
     def local(self, vertices: np.ndarray, rigid: bool) -> LocalCloud:
-        """The object-frame cloud for these vertices; a rigid shape's (and its KD-tree) is built once."""
+        """The object-frame cloud for these vertices; a rigid shape's is built once."""
         if rigid and self._rigid is not None:
             return self._rigid
         cloud = LocalCloud(*self.points_normals(vertices), self.spacing)
@@ -78,7 +78,7 @@ class ContactCloud:
 
 @dataclass
 class LocalCloud:
-    """Contact points of an object in its own frame, with a KD-tree built on first use."""
+    """Contact points of an object in its own frame; the support structure is built on first use."""
 
     points: np.ndarray
     """(P, 3) object frame, metres"""
@@ -86,8 +86,8 @@ class LocalCloud:
     """(P, 3) outward unit normals, object frame"""
     spacing: float
     """typical neighbour distance (m)"""
-    _tree: object = field(default=None, repr=False)
     _corners: np.ndarray | None = field(default=None, repr=False)
+    _upward: tuple | None = field(default=None, repr=False)
 
     def corners(self) -> np.ndarray:
         """(8, 3) corners of the object-frame bounding box (cached: reductions over P points add up)."""
@@ -96,12 +96,18 @@ class LocalCloud:
             self._corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         return self._corners
 
-    def tree(self):
-        if self._tree is None:
+    def upward(self, R: np.ndarray, t: np.ndarray, min_normal_z: float):
+        """The upward-facing points at pose (R, t): a KD-tree on their world xy, their world points
+        (U, 3) and unit normals (U, 3). Kept for the last pose, so a static support builds it once."""
+        key = (R.tobytes(), t.tobytes(), min_normal_z)
+        if self._upward is None or self._upward[0] != key:
             from scipy.spatial import cKDTree
 
-            self._tree = cKDTree(self.points)
-        return self._tree
+            normals = self.normals @ R.T
+            up = normals[:, 2] >= min_normal_z
+            points = self.points[up] @ R.T + t
+            self._upward = (key, cKDTree(points[:, :2]) if up.any() else None, points, normals[up])
+        return self._upward[1:]
 
 
 @dataclass
@@ -169,34 +175,39 @@ def correction(d_min: float, eps: float, cap: float) -> float:
 def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: float) -> float:
     """Smallest vertical gap (m) from world points ``bottom`` (B, 3) to the upward surface of ``body`` (eq. 13).
 
-    Only bottom points within ``radius`` of the body's surface count (KD-tree nearest
-    surface point), only where that surface faces up and lies under the point (not
-    beside it: a mug next to a plate is not on the plate); the gap is the signed distance
-    to the local tangent plane measured along +Z. ``inf`` when the body gives no support.
+    Eq. 13 takes the nearest surface point (KD-tree); inside a support that can be a side
+    wall rather than the top the object must come out of, so here the KD-tree holds the
+    body's upward-facing surface (normal z >= ``min_normal_z``) by its horizontal position,
+    and each bottom point is measured vertically to the tangent plane of the surface points
+    within ``spacing`` of it in plan: directly under it (a mug next to a plate is not on
+    the plate), the highest where several are. Gaps count within ``radius`` (above or
+    inside), and only when the bottom's centre is over the body too (the rim of an object
+    standing beside a thin one is not carried by it; an object whose centre is not over a
+    support would tip off it). ``inf`` when the body gives no support.
     """
     lo, hi = body.world_bounds()
     blo, bhi = bottom.min(axis=0), bottom.max(axis=0)
     r = radius
     if (blo[:2] > hi[:2] + r).any() or (bhi[:2] < lo[:2] - r).any() or blo[2] > hi[2] + r or bhi[2] < lo[2] - r:
         return np.inf
-    local = bottom - body.t
-    local[:, 2] -= body.dz
-    local = local @ body.R  # R^T (p - t)
-    cloud = body.cloud
-    dist, nn = cloud.tree().query(local, distance_upper_bound=radius)
-    hit = np.isfinite(dist)
-    if not hit.any():
+    tree, points, normals = body.cloud.upward(body.R, body.t, min_normal_z)
+    if tree is None:
         return np.inf
-    nn = nn[hit]
-    n_local = cloud.normals[nn]
-    nz = n_local @ body.R[2]  # z of the world normal
-    delta = local[hit] - cloud.points[nn]
-    offset = np.einsum("ij,ij->i", delta, n_local)
-    sideways = np.linalg.norm(delta - offset[:, None] * n_local, axis=1)
-    under = (nz >= min_normal_z) & (sideways <= cloud.spacing)
-    if not under.any():
+    k = min(8, len(points))
+    dist, nn = tree.query(bottom[:, :2], k=k, distance_upper_bound=body.cloud.spacing)
+    dist, nn = dist.reshape(len(bottom), k), nn.reshape(len(bottom), k)
+    found = np.isfinite(dist)
+    nn = np.where(found, nn, 0)
+    p, n = points[nn], normals[nn]  # (B, k, 3)
+    # height of each neighbour's tangent plane at the bottom point's (x, y)
+    h = p[..., 2] + body.dz - (n[..., 0] * (bottom[:, None, 0] - p[..., 0]) + n[..., 1] * (bottom[:, None, 1] - p[..., 1])) / n[..., 2]
+    top = np.where(found, h, -np.inf).max(axis=1)
+    gap = bottom[:, 2] - top  # +inf where nothing is under the point
+    centre = np.argmin(np.linalg.norm(bottom[:, :2] - bottom[:, :2].mean(axis=0), axis=1))
+    near = np.abs(gap) <= radius
+    if not near[centre]:
         return np.inf
-    return float((offset[under] / nz[under]).min())
+    return float(gap[near].min())
 
 
 def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_asm: int, min_normal_z: float) -> list[Settled]:
