@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import trimesh
+from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
 
 from ovow.cli import main
@@ -225,9 +226,21 @@ def test_smooth_corrections_respect_the_bound(seed):
     lower = target - np.abs(rng.normal(0.0, 0.005, 50))
     tight = rng.random(50) < 0.3  # frames where the bound is the target itself (penetration)
     lower[tight] = target[tight]
-    x = smooth_corrections(target, lower, 10.0)
+    z = rng.normal(0.0, 0.003, 50)
+    contact = rng.random(50) < 0.8
+    x = smooth_corrections(target, lower, 10.0, z, contact)
     assert (x >= lower - 1e-12).all()
-    assert np.abs(np.diff(x, 2)).mean() < np.abs(np.diff(target, 2)).mean()
+    # the active-set solution is the optimum bounded least squares (BVLS) finds
+    rows = [t for t in range(48) if contact[t : t + 3].all()]
+    D2 = np.zeros((len(rows), 50))
+    for k, t in enumerate(rows):
+        D2[k, t : t + 3] = [1.0, -2.0, 1.0]
+    A = np.vstack([np.eye(50), np.sqrt(10.0) * D2])
+    b = np.concatenate([target, -np.sqrt(10.0) * D2 @ z])
+    ref = lsq_linear(A, b, bounds=(np.minimum(lower, target), np.inf), method="bvls").x
+    assert np.abs(x - ref).max() < 1e-9
+    smooth = smooth_corrections(target, lower, 10.0)
+    assert np.abs(np.diff(smooth, 2)).mean() < np.abs(np.diff(target, 2)).mean()
     const = smooth_corrections(np.full(20, 0.01), np.full(20, -1.0), 10.0)
     assert np.allclose(const, 0.01, atol=1e-8)
 
@@ -272,3 +285,20 @@ def test_cli_assemble_writes_the_bundle_and_reports(tmp_path, toy, capsys):
     assert "assembly:" in capsys.readouterr().out
     assert main(["assemble", str(tmp_path / "missing")]) == 2
     assert main(["assemble", str(src), "--cloud", str(tmp_path / "nope.ply")]) == 2
+
+
+def test_lighting_turns_with_the_world():
+    """The key light keeps its direction relative to the objects when the ground is aligned."""
+    from ovow.physics.ground import alignment, apply_alignment
+    from ovow.scene import Ground, Lighting
+    from ovow.synth.toy import toy_scene
+
+    scene = toy_scene(n_frames=2)
+    tilted = Ground(normal=[0.0, -1.0, 0.2], offset=0.3)
+    env = np.random.default_rng(0).random((16, 32, 3)).astype(np.float32)
+    scene = dataclasses.replace(scene, ground=tilted, lighting=Lighting(environment=env, sun_direction=[0.0, -1.0, 0.0]))
+    T = alignment(tilted)
+    out = apply_alignment(scene, T)
+    np.testing.assert_allclose(out.lighting.sun_direction, T[:3, :3] @ [0.0, -1.0, 0.0], atol=1e-12)
+    assert out.lighting.environment.shape == env.shape
+    assert out.ground.is_aligned

@@ -1,7 +1,10 @@
 """The real single RGB-D frames in shared/data/real-tabletop: objects found, table as ground, stable.
 
-Counts are approximate by eye (shared/data/README.md); the checks allow what the CPU
-segmenter is known to miss (touching or stacked objects it joins) and nothing absurd.
+Counts are approximate by eye (shared/data/README.md). The accepted range per scene is the
+README count plus at most one (one object split in two: the lego brick of scene4) down to
+the count less the joins the CPU segmenter is known to make there (docs/real_tabletop.md:
+a can stacked on a can and objects touching at the same depth stay one instance), so a
+regression that joins or splits one more object than today fails.
 """
 
 from __future__ import annotations
@@ -21,8 +24,13 @@ if not DATA.is_dir():  # the working tree may sit elsewhere; the data folder is 
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data not present")
 
-#: scene -> (approximate count from the README, fewest accepted, most accepted)
-COUNTS = {"scene0": (10, 8, 12), "scene2": (9, 5, 10), "scene4": (4, 4, 5), "scene5": (3, 3, 4)}
+#: scene -> (approximate count from the README, fewest accepted, most accepted); known joins:
+#: scene1 a can with a mug, a meat can with a bowl, two cans; scene2 the stack, the drill with the mug,
+#: the bowl with the can inside it; scene3 the stack, the drill with the mug
+COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 6, 11), "scene2": (9, 5, 10), "scene3": (10, 7, 11),
+          "scene4": (4, 4, 5), "scene5": (3, 3, 3)}
+#: scenes whose reconstruction stays still in MuJoCo (all six in docs/real_tabletop.md)
+STABLE = ["scene0", "scene1", "scene2", "scene3", "scene4", "scene5"]
 
 
 @pytest.mark.parametrize("name", sorted(COUNTS))
@@ -66,11 +74,20 @@ def test_floor_is_not_the_support_in_scene5():
         assert r.mean() < 400, tr.label
 
 
+def test_no_spurious_blob_in_scene5():
+    seq = ovow.open_sequence(DATA / "scene5")
+    dec = decompose(seq, track_camera(seq).camera)
+    # the three containers are large; nothing small (a speck of glare on the table) survives
+    assert min(int(tr.masks[0].sum()) for tr in dec.tracks) > 2000
+
+
 @pytest.mark.slow
-def test_real_scene_reconstructs_assembles_and_stays_still(tmp_path, monkeypatch):
+@pytest.mark.parametrize("name", STABLE)
+def test_real_scene_reconstructs_assembles_and_stays_still(name, tmp_path, monkeypatch):
     monkeypatch.setenv("OVOW_CACHE", str(tmp_path / "cache"))
-    scene = ovow.reconstruct(DATA / "scene4")
-    assert 4 <= len(scene.instances) <= 5
+    scene = ovow.reconstruct(DATA / name)
+    _, lo, hi = COUNTS[name]
+    assert lo <= len(scene.instances) <= hi
     assert scene.ground.is_aligned
     assert all(inst.mesh.watertight for inst in scene.instances)
     report = ovow.verify(scene, seconds=1.0, collision="hull")

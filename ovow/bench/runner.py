@@ -65,14 +65,33 @@ class Suite:
     size: int
     #: objects per scene, drawn per scene in this inclusive range (paper: 3-5)
     n_objects: tuple[int, int] = (3, 5)
+    #: layouts cycled over the scenes (segmentation and assembly are only tested by the harder ones)
+    layouts: tuple[str, ...] = ("spread",)
+    #: cameras cycled over the scenes (a moving camera tests odometry)
+    cameras: tuple[str, ...] = ("static",)
+
+    def synth_config(self, seed: int, motion: str):
+        """The :class:`~ovow.synth.SynthConfig` of scene ``seed``: layout and camera cycle with the seed."""
+        from ovow.synth import SynthConfig
+
+        return SynthConfig(
+            seed=seed,
+            motion=motion,
+            n_frames=self.n_frames,
+            size=self.size,
+            n_objects=self.n_objects,
+            layout=self.layouts[seed % len(self.layouts)],
+            camera=self.cameras[(seed // len(self.layouts)) % len(self.cameras)],
+        )
 
 
 #: the default suites: OVOW-3D-Scene-Bench (120 static), OVOW-4D-Scene-Bench (120 rigid),
 #: the deformable validation kind (issue 7), and 10 small scenes for development
+_LAYOUTS = ("spread", "touching", "stacked", "clutter")
 SUITES: dict[str, Suite] = {
     "quick": Suite("quick", 10, ("static", "rigid"), n_frames=16, size=128),
-    "3d": Suite("3d", 120, ("static",), n_frames=108, size=512),
-    "4d": Suite("4d", 120, ("rigid",), n_frames=108, size=512),
+    "3d": Suite("3d", 120, ("static",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
+    "4d": Suite("4d", 120, ("rigid",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
     "deformable": Suite("deformable", 30, ("deformable",), n_frames=108, size=512),
 }
 
@@ -149,16 +168,12 @@ def _generate(job: SceneJob) -> Path:
     if (job.path / "gt").is_dir():
         return job.path
     from ovow._mujoco import import_mujoco
-    from ovow.synth import SynthConfig, generate
+    from ovow.synth import generate
 
     # pick the headless GL backend before anything imports mujoco without it (the settling
     # simulation does), or the renderer finds no OpenGL platform
     import_mujoco(render=True)
-    suite = job.suite
-    synth = SynthConfig(
-        seed=job.seed, motion=job.motion, n_frames=suite.n_frames, size=suite.size, n_objects=suite.n_objects
-    )
-    return Path(generate(job.path, synth))
+    return Path(generate(job.path, job.suite.synth_config(job.seed, job.motion)))
 
 
 # --------------------------------------------------------------------------- measuring

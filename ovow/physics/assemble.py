@@ -234,9 +234,9 @@ def smooth_corrections(
 
     Solves ``min_x |x - target|^2 + lam |D2 (z + x)|^2  s.t.  x >= lower``, where D2 takes
     second differences over frames in contact only (frames in flight keep their tracked
-    motion), as a bounded sparse least-squares problem. The per-frame rule of eq. 12
-    leaves an object resting on its support anywhere in the contact band [-eps, eps]
-    frame by frame, which shows as jitter; the smoothing keeps it still.
+    motion): a bound-constrained convex quadratic program with a banded Hessian. The
+    per-frame rule of eq. 12 leaves an object resting on its support anywhere in the
+    contact band [-eps, eps] frame by frame, which shows as jitter; the smoothing keeps it still.
 
     Parameters
     ----------
@@ -255,18 +255,33 @@ def smooth_corrections(
         return np.maximum(target, lb)
     from scipy import sparse
     from scipy.optimize import lsq_linear
+    from scipy.sparse.linalg import spsolve
 
     n = len(rows)
     D2 = sparse.csr_matrix(
         (np.tile([1.0, -2.0, 1.0], n), (np.repeat(np.arange(n), 3), (rows[:, None] + np.arange(3)).ravel())), shape=(n, T)
     )
+    # normal equations of the objective: H x = f, H = I + lam D2^T D2 (banded, positive definite)
+    H = (sparse.eye(T) + lam * (D2.T @ D2)).tocsc()
+    f = target - lam * (D2.T @ (D2 @ z))
+    # primal-dual active set (Hintermueller, Ito & Kunisch 2002): exact for this strictly
+    # convex QP in a few banded solves (~1 ms at T = 108, where BVLS takes 15-600 ms
+    # depending on BLAS threading); bounded least squares stays as the fallback
+    fixed = target <= lb
+    for _ in range(50):
+        free = ~fixed
+        x = np.where(fixed, lb, 0.0)
+        if free.any():
+            x[free] = spsolve(H[free][:, free], f[free] - H[free][:, fixed] @ lb[fixed])
+        grad = H @ x - f
+        leave = fixed & (grad < 0)  # the bound pushes the wrong way: release it
+        enter = free & (x < lb)
+        if not (leave.any() or enter.any()):
+            return np.maximum(x, lb)
+        fixed = (fixed | enter) & ~leave
     A = sparse.vstack([sparse.eye(T), np.sqrt(lam) * D2]).tocsr()
     b = np.concatenate([target, -np.sqrt(lam) * (D2 @ z)])
-    bounds = (lb, np.full(T, np.inf))
-    if T <= 1000:  # dense BVLS is exact and ~5x faster than TRF at video lengths (30 vs 170 ms at T = 108)
-        sol = lsq_linear(A.toarray(), b, bounds=bounds, method="bvls")
-    else:
-        sol = lsq_linear(A, b, bounds=bounds, method="trf", lsmr_tol="auto", tol=1e-12)
+    sol = lsq_linear(A, b, bounds=(lb, np.full(T, np.inf)), method="trf", lsmr_tol="auto", tol=1e-12)
     return np.maximum(sol.x, lb)
 
 

@@ -254,7 +254,13 @@ def alignment(ground: Ground) -> np.ndarray:
 
 
 def apply_alignment(scene: Scene, T: np.ndarray) -> Scene:
-    """The scene moved rigidly by ``T`` (4, 4): poses := T @ poses, extrinsics := E @ inv(T), ground := z = 0."""
+    """The scene moved rigidly by ``T`` (4, 4): poses := T @ poses, extrinsics := E @ inv(T), ground := z = 0.
+
+    The lighting turns with the world: the environment map and key light are world directions.
+    """
+    from ovow.recon.lighting import rotate_lighting
+
     instances = [dataclasses.replace(inst, poses=T @ inst.poses) for inst in scene.instances]
     camera = dataclasses.replace(scene.camera, world_to_camera=scene.camera.world_to_camera @ invert_se3(T))
-    return dataclasses.replace(scene, instances=tuple(instances), camera=camera, ground=Ground())
+    lighting = rotate_lighting(scene.lighting, T[:3, :3])
+    return dataclasses.replace(scene, instances=tuple(instances), camera=camera, ground=Ground(), lighting=lighting)

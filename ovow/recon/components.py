@@ -194,9 +194,10 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     jumps = _jumps(np.where(valid, depth, 0.0), cfg)
     normals = _normals(cam_pts, valid, k, jumps)
     cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
-    core, count = ndimage.label(obj & ~cut)
-    if count == 0:
-        return np.zeros(obj.shape, np.int32)
+    height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)
+    # the skirt of pixels just above the table around every object (sensor blur at its foot, contact
+    # shadows) bridges objects that stand close: the cores connect above it, the skirt joins them after
+    core, count = ndimage.label(obj & ~cut & (height > cfg.core_height))
     sizes = np.bincount(core.ravel())
     small = sizes < min_pixels
     small[0] = True
@@ -210,18 +211,32 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], cfg, ndimage):
             n_out += 1
             out[sl][part] = n_out
-    if n_out == 0:
-        return out
     # pixels on cuts and small specks join the nearest component when depth agrees
     rest = obj & (out == 0)
-    if rest.any():
+    if rest.any() and n_out:
         dist, (ri, ci) = ndimage.distance_transform_edt(out == 0, return_indices=True)
         agree = np.abs(depth - depth[ri, ci]) < cfg.jump + cfg.jump_rel * depth
         take = rest & agree & (dist <= 2 * k + 1)
         out[take] = out[ri, ci][take]
-    height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)
+    # low pieces left over: the foot of the component they border most, else (a flat object) their own
+    low, n_low = ndimage.label(obj & ~cut & (out == 0))
+    ring = np.ones((2 * k + 3,) * 2, bool)
+    for i, box in enumerate(ndimage.find_objects(low), 1):
+        sl = _grow_box(box, k + 1, obj.shape)
+        piece = low[sl] == i
+        if piece.sum() < min_pixels:
+            continue
+        near = out[sl][ndimage.binary_dilation(piece, structure=ring) & ~piece]
+        near = near[near > 0]
+        if len(near):
+            out[sl][piece] = np.bincount(near).argmax()
+        else:
+            n_out += 1
+            out[sl][piece] = n_out
+    if not out.any():
+        return out
     on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
-    return _merge_and_ground(out, height, on_support, cfg, ndimage)
+    return _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
 
 
 def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple[slice, slice]:
@@ -229,12 +244,33 @@ def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple
     return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
 
 
-def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.ndarray, cfg: SegmentConfig, ndimage
-                      ) -> np.ndarray:
+def _support_region(on_support: np.ndarray, ndimage) -> np.ndarray:
+    """(h, w) bool: the image's convex hull of the support's large visible pieces.
+
+    An object on the table has its foot on the table in the image too; a piece of a chair
+    seat behind the table, at the table's height, has its foot beyond the table's far edge.
+    Pieces under a fifth of the largest (a coplanar chair seat, specks) do not count.
+    """
+    cv2 = require("cv2", "support region", "opencv-python-headless")
+    labels, count = ndimage.label(on_support)
+    out = np.zeros(on_support.shape, np.uint8)
+    if count == 0:
+        return out.astype(bool)
+    sizes = np.bincount(labels.ravel())[1:]
+    big = np.isin(labels, 1 + np.flatnonzero(sizes >= 0.2 * sizes.max()))
+    rows, cols = np.nonzero(big)
+    hull = cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32))
+    cv2.fillConvexPoly(out, hull, 1)
+    return out.astype(bool)
+
+
+def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.ndarray, lab: np.ndarray,
+                      cfg: SegmentConfig, ndimage) -> np.ndarray:
     """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
 
     A part that touches another in the image, reaches no higher than it and does not reach
-    down as far is seen *inside* it (a cup's inner wall, a lid): one object; so is a part
+    down as far is seen *inside* it (a cup's inner wall, a lid) and, being the same object,
+    has its colour: one object (a can of another colour in a bowl stays apart); so is a part
     whose surroundings are mostly other parts (a tray's floor within its rim). A stacked
     object reaches higher than the one below it and stays separate. A component rests on the
     support when its lowest points are near the support's height *and* it borders visible
@@ -246,7 +282,8 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         return labels
     r = cfg.normal_window + 2  # reaches across the cut lines between two parts
     ring = np.ones((2 * r + 1,) * 2, bool)
-    stats, adjacent, borders, enclosed = {}, {}, {}, {}
+    table = _support_region(on_support, ndimage)
+    stats, adjacent, borders, enclosed, colour, over = {}, {}, {}, {}, {}, {}
     for i, box in enumerate(boxes, 1):
         if box is None:
             continue
@@ -254,6 +291,9 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         own = labels[sl] == i
         h = height[sl][own]
         stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
+        foot = own & (height[sl] < stats[i][0] + cfg.touch_height)
+        over[i] = table[sl][foot].mean() >= 0.5 if foot.any() else False
+        colour[i] = np.median(lab[sl][own], axis=0) * np.array([0.5, 1.0, 1.0])  # shading: lightness counts half
         grown = ndimage.binary_dilation(own, structure=ring)
         adjacent[i] = {int(j) for j in np.unique(labels[sl][grown]) if j and j != i}
         ring_px = grown & ~own
@@ -268,17 +308,18 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
 
     for i in sorted(stats, key=lambda i: stats[i][1]):
         lo, hi = stats[i]
-        hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo]
+        hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo
+                 and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta]
         if hosts:
             parent[root(i)] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
     for i in stats:
         if enclosed[i]:  # a part surrounded by others (a tray's floor inside its rim pieces) joins them all
             for j in adjacent[i]:
-                if root(j) != root(i):
+                if root(j) != root(i) and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta:
                     parent[root(j)] = root(i)
     # a round object's lowest visible point can be well above its contact: relative to its top too
     reach = {i: max(cfg.touch_height, min(cfg.touch_fraction * stats[i][1], cfg.touch_max)) for i in stats}
-    grounded = {i for i in stats if stats[i][0] < reach[i] and borders[i]}
+    grounded = {i for i in stats if stats[i][0] < reach[i] and borders[i] and over[i]}
     frontier = list(grounded)
     while frontier:
         i = frontier.pop()

@@ -36,6 +36,14 @@ class MotionConfig:
     tau_rmse: float = 0.006  #: m; a rigid fit worse than this on most frames means the shape changes
     deformable_share: float = 0.5  #: share of tracked frames whose residual must exceed tau_rmse
     min_fitness: float = 0.3  #: frames tracked with a lower fitness are not used
+    shape_percentile: float = 90.0  #: of observed-point-to-posed-surface distances, the per-frame rigid-fit residual
+    tau_shape: float = 0.006  #: m; a rigid-fit residual this far above the anchor frame's means the shape changed
+    tau_shape_rel: float = 0.04  #: or this fraction of the object's size, whichever is larger
+    shape_share: float = 0.12  #: share of observed frames (at least ``shape_min_frames``) that must exceed it
+    shape_min_frames: int = 3  #: a shape change lasts; fewer frames are a segmentation or tracking glitch
+    shape_points: int = 2000  #: observed points per frame used for the rigid-fit residual
+    free_space_margin: float = 0.01  #: m; the camera sees this far past the posed mesh: the mesh is not there
+    tau_free_space: float = 0.10  #: rise of the share of the posed mesh's pixels seen through that means deformation
 
 
 @dataclass(frozen=True)
@@ -57,6 +65,7 @@ def measure_motion(
     fitness: np.ndarray | None = None,
     extent: float = 0.0,
     vertices: np.ndarray | None = None,
+    shape_residual: np.ndarray | None = None,
     config: MotionConfig = MotionConfig(),
 ) -> MotionEvidence:
     """Measure one instance's motion from its tracked world poses and classify it.
@@ -70,6 +79,9 @@ def measure_motion(
     extent : metres, the object's size (bounding-box diagonal); scales the translation threshold
     vertices : (V, 3) object-frame mesh vertices; when given, "moving" means the posed surface
         moves (symmetric objects spinning in place count as static); else pose translation/rotation
+    shape_residual : ((T,), (T,)), :func:`rigid_fit_residual` (distance, free space); when given, an object whose rigid fit
+        degrades on a lasting share of frames (:func:`shape_changes`) is deformable even if its pose
+        stays put (a ball squashed in place); else the tracker's rmse decides (``tau_rmse``)
 
     Returns
     -------
@@ -98,7 +110,11 @@ def measure_motion(
         moving = _surface_shift(np.asarray(vertices, np.float64), rel, config) > tau_t
     else:
         moving = translation > tau_t or rotation > config.tau_rotation_deg
-    if not moving:
+    if shape_residual is not None:
+        distance, free_space = (np.asarray(x, np.float64) for x in shape_residual)
+        deforming = shape_changes(distance, free_space, anchor, extent, config)
+        motion = Motion.DEFORMABLE if deforming else Motion.RIGID if moving else Motion.STATIC
+    elif not moving:
         motion = Motion.STATIC
     elif residual.size and np.mean(residual > config.tau_rmse) >= config.deformable_share:
         motion = Motion.DEFORMABLE
@@ -133,3 +149,89 @@ def classify_motion(
     """The motion class alone; see :func:`measure_motion` for the parameters and the evidence."""
     return measure_motion(poses, rmse, anchor=anchor, fitness=fitness, extent=extent, vertices=vertices,
                           config=config).motion
+
+
+def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
+                       config: MotionConfig = MotionConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid fit's residual over time, both ways: data -> model distance and model -> data free space.
+
+    This is the full rigid-fit residual, not the tracker's inlier rmse (which is truncated
+    at its correspondence distance, so a squashed ball that ICP slides onto its visible top
+    still scores well). Both directions are needed: a sponge compressed along one axis keeps
+    its observed points on the template's planes (data -> model stays small) but the rigid
+    template now covers pixels where the camera sees the background *behind* it.
+
+    Parameters
+    ----------
+    seq : sequence with depth (metres); camera : ovow.Camera
+    masks : (T, H, W) bool; vertices (V, 3) / faces (F, 3): the object-frame mesh
+    poses : (T, 4, 4) object-to-world as tracked rigidly
+
+    Returns
+    -------
+    distance : (T,) metres, ``shape_percentile`` of the observed-point-to-posed-surface distances
+    free_space : (T,) share of the pixels the posed mesh covers where the camera sees past it
+        (outside the mask and farther than the mesh by ``free_space_margin``); occluders in front
+        do not count. NaN where the object has fewer than 10 valid pixels.
+    """
+    import open3d as o3d
+
+    from ovow.recon.deform import observed_points
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    rng = np.random.default_rng(0)
+    T = len(poses)
+    distance, free = np.full(T, np.nan), np.full(T, np.nan)
+    H, W = masks.shape[1:]
+    for t in range(T):
+        if masks[t].sum() < 10:
+            continue
+        depth = seq[t].depth
+        K = camera.K[t]
+        c2o = invert_se3(poses[t]) @ camera.camera_to_world(t)
+        pts = observed_points(depth, masks[t], K, c2o)
+        if len(pts) < 10:
+            continue
+        if len(pts) > config.shape_points:
+            pts = pts[rng.choice(len(pts), config.shape_points, replace=False)]
+        distance[t] = float(np.percentile(scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy(),
+                                          config.shape_percentile))
+        # rays through the pixels of the posed mesh's bounding box, cast in the object frame
+        o2c = invert_se3(c2o)
+        cam_v = vertices @ o2c[:3, :3].T + o2c[:3, 3]
+        if (cam_v[:, 2] <= 1e-3).any():
+            continue
+        uv = cam_v[:, :2] / cam_v[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+        u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int), 0, [W - 1, H - 1])
+        u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int), 0, [W - 1, H - 1])
+        vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+        dirs = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones(uu.shape)], axis=-1).reshape(-1, 3)
+        rays = np.concatenate([np.broadcast_to(c2o[:3, 3], dirs.shape), dirs @ c2o[:3, :3].T], axis=1)
+        z_model = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()  # = camera z (dir z=1)
+        hit = np.isfinite(z_model)
+        if hit.sum() < 10:
+            continue
+        z_obs = depth[vv.ravel(), uu.ravel()]
+        past = (z_obs > z_model + config.free_space_margin) & ~masks[t][vv.ravel(), uu.ravel()]
+        free[t] = float(past[hit].mean())
+    return distance, free
+
+
+def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, extent: float,
+                  config: MotionConfig = MotionConfig()) -> bool:
+    """True when the rigid fit (:func:`rigid_fit_residual`) degrades from the anchor's on a lasting share of frames.
+
+    The anchor frame is where the mesh was built, so its residual is the mesh's own error.
+    """
+    seen = np.isfinite(distance) & np.isfinite(free_space)
+    if not seen.any():
+        return False
+
+    def rise(x: np.ndarray) -> np.ndarray:
+        base = x[anchor] if seen[anchor] else float(np.min(x[seen]))
+        return x[seen] - base
+
+    tau = max(config.tau_shape, config.tau_shape_rel * extent)
+    over = (rise(distance) > tau) | (rise(free_space) > config.tau_free_space)
+    return int(over.sum()) >= max(config.shape_min_frames, config.shape_share * seen.sum())

@@ -36,7 +36,7 @@ from ovow.recon.backends import default_backends, get_backend
 from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stage_key
 from ovow.recon.camera import CameraConfig, CameraResult
 from ovow.recon.mesh import MeshConfig
-from ovow.recon.motion import MotionConfig, measure_motion
+from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
 from ovow.recon.track import TrackConfig, lock_static
 from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3
@@ -256,8 +256,10 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support, config=config.mesh)
     result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, pose_anchor, config=config.track)
     extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    shape = timed("motion", rigid_fit_residual, seq, camera, masks, mesh.vertices, mesh.faces, result.poses,
+                  config.motion)
     evidence = timed("motion", measure_motion, result.poses, result.rmse, anchor=anchor, fitness=result.fitness,
-                     extent=extent, vertices=mesh.vertices, config=config.motion)
+                     extent=extent, vertices=mesh.vertices, shape_residual=shape, config=config.motion)
     motion = evidence.motion
     vertices = None
     poses = result.poses

@@ -55,6 +55,7 @@ class SegmentConfig:
     hull_margin: float = 0.01  #: m added around the support's extent
     jump: float = 0.01  #: m, plus jump_rel * depth: neighbours farther apart in depth do not connect
     jump_rel: float = 0.03
+    core_height: float = 0.02  #: m above the support: lower pixels (an object's foot) do not connect two objects
     crease_deg: float = 35.0  #: concave bend (deg) between normals that separates touching objects
     enclosed_share: float = 0.6  #: a part whose image border is this much other parts is inside them
     nest_tol: float = 0.01  #: m: a part within this of another's top and above its bottom is inside it
