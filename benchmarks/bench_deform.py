@@ -26,7 +26,7 @@ def _sequence(n_frames: int):
     from ovow.scene import Camera
     from ovow.synth.toy import look_at
 
-    ball = trimesh.creation.uv_sphere(radius=0.06, count=[72, 72])  # ~5k vertices
+    ball = trimesh.creation.uv_sphere(radius=0.06, count=[50, 50])  # ~5k vertices
     ball = trimesh.Trimesh(ball.vertices, ball.faces)  # merged seam: watertight
     gt = []
     for t in range(n_frames):

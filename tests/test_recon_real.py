@@ -1,10 +1,11 @@
 """The real single RGB-D frames in shared/data/real-tabletop: objects found, table as ground, stable.
 
-Counts are approximate by eye (shared/data/README.md). The accepted range per scene is the
-README count plus at most one (one object split in two: the lego brick of scene4) down to
-the count less the joins the CPU segmenter is known to make there (docs/real_tabletop.md:
-a can stacked on a can and objects touching at the same depth stay one instance), so a
-regression that joins or splits one more object than today fails.
+Counts per scene (shared/data/README.md): scene0-3 are approximate by eye ("~10"), so the
+range accepted there is one more than the README (one object split in two, or a miscount)
+down to one less than the CPU segmenter finds today, which is itself short of the README
+by the joins it is known to make (docs/real_tabletop.md: a can stacked on a can, objects
+touching at the same depth stay one instance). scene4 and scene5 are exact counts (4 and
+3), and are found exactly. A regression that joins or splits more than that fails.
 """
 
 from __future__ import annotations
@@ -24,11 +25,11 @@ if not DATA.is_dir():  # the working tree may sit elsewhere; the data folder is 
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data not present")
 
-#: scene -> (approximate count from the README, fewest accepted, most accepted); known joins:
-#: scene1 a can with a mug, a meat can with a bowl, two cans; scene2 the stack, the drill with the mug,
-#: the bowl with the can inside it; scene3 the stack, the drill with the mug
+#: scene -> (README count, fewest accepted, most accepted); known joins: scene1 two cans with a mug,
+#: a meat can with a bowl; scene2 the stack, the drill with a bowl and the can inside it; scene3 the
+#: stack, the can inside the bowl
 COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 6, 11), "scene2": (9, 5, 10), "scene3": (10, 7, 11),
-          "scene4": (4, 4, 5), "scene5": (3, 3, 3)}
+          "scene4": (4, 4, 4), "scene5": (3, 3, 3)}
 #: scenes whose reconstruction stays still in MuJoCo (all six in docs/real_tabletop.md)
 STABLE = ["scene0", "scene1", "scene2", "scene3", "scene4", "scene5"]
 
@@ -55,11 +56,11 @@ def test_objects_found(name):
 def test_chair_behind_the_table_is_not_an_object():
     seq = ovow.open_sequence(DATA / "scene4")
     dec = decompose(seq, track_camera(seq).camera)
-    # the chair fills the top right of the image (rows < 150, columns 280..620): no large instance there
+    # the chair fills the top right of the image (rows < 150, columns 280..620): no instance lies there,
+    # not even a small piece of its seat at the table's height
     for tr in dec.tracks:
         r, c = np.nonzero(tr.masks[0])
-        in_chair = ((r < 150) & (c > 280)).mean()
-        assert not (in_chair > 0.5 and len(r) > 5000), tr.label
+        assert ((r < 150) & (c > 280)).mean() < 0.5, tr.label
 
 
 def test_floor_is_not_the_support_in_scene5():
@@ -90,5 +91,5 @@ def test_real_scene_reconstructs_assembles_and_stays_still(name, tmp_path, monke
     assert lo <= len(scene.instances) <= hi
     assert scene.ground.is_aligned
     assert all(inst.mesh.watertight for inst in scene.instances)
-    report = ovow.verify(scene, seconds=1.0, collision="hull")
-    assert report.stable, report
+    report = ovow.verify(scene)  # as in docs/real_tabletop.md
+    assert report.stable, [(o.label, o.max_displacement) for o in report.objects if not o.stable]

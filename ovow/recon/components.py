@@ -2,9 +2,13 @@
 
 One subsampled RGB-D frame in, an id image out: pixels above the support and inside its
 extent, split where neighbours jump in depth or fold into a concave crease (two objects
-meeting), split again where two coherent colour regions meet at a concave seam, then
-parts of one object joined (a cup's inner wall, a tray's floor inside its rim) and
-components that rest on nothing dropped.
+meeting); the pixels just above the table (an object's blurred foot, which bridges objects
+standing close) connect nothing and join their object afterwards. Each component is cut
+into colour regions (k-means), and two regions of distinct colours meeting at a concave
+seam are two objects (a mug against a drill). Then parts of one object are joined (a cup's
+inner wall, a tray's floor inside its rim, a bowl's front wall cut off at the rim, all of
+the object's colour), and components that rest on nothing are dropped, as are those whose
+foot is not on the table in the image (a chair seat behind the table at its height).
 """
 
 from __future__ import annotations
@@ -135,49 +139,100 @@ def _object_pixels(world: np.ndarray, valid: np.ndarray, depth: np.ndarray, plan
     return keep.reshape(valid.shape)
 
 
-def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
-                     ) -> list[np.ndarray]:
-    """Split one component mask in two when its colours form two distinct, coherent regions."""
+def _colour_regions(comp: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndimage) -> tuple[np.ndarray, int]:
+    """(h, w) int region ids (0 outside ``comp``) of the colour groups of one component, and their count.
+
+    k-means (OpenCV) into ``colour_groups`` colours, each colour's connected regions a region;
+    regions under ``colour_min_region`` pixels (print, highlights) join the neighbour they border most.
+    """
+    cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
     # lightness counts half: shading makes one object light and dark, chroma tells two objects apart
-    pix = lab[comp] * np.array([0.5, 1.0, 1.0])
-    if len(pix) < 40:
-        return [comp]
-    # 2-means, started from the median colour and the pixel farthest from it
-    med = np.median(pix, axis=0)
-    centres = np.stack([med, pix[np.argmax(((pix - med) ** 2).sum(-1))]])
-    for _ in range(8):
-        assign = np.argmin(((pix[:, None, :] - centres[None]) ** 2).sum(-1), axis=1)
-        if assign.min() == assign.max():
-            return [comp]
-        centres = np.stack([pix[assign == j].mean(axis=0) for j in (0, 1)])
-    if np.linalg.norm(centres[0] - centres[1]) < cfg.colour_split_delta:
-        return [comp]
-    parts = []
-    for j in (0, 1):
-        m = np.zeros_like(comp)
-        m[comp] = assign == j
-        labels, count = ndimage.label(m)
-        if count == 0:
-            return [comp]
-        sizes = np.bincount(labels.ravel())[1:]
-        if sizes.max() < cfg.colour_coherence * m.sum():
-            return [comp]  # scattered (print, texture): one object with a pattern
-        parts.append(labels == 1 + np.argmax(sizes))
-    # only a concave seam (one object meeting another) splits; a convex or flat one (the rim of
-    # a can, the printed face of a box) joins parts of one object
-    grow = [ndimage.binary_dilation(p, iterations=2) for p in parts]
-    side = [grow[1] & parts[0], grow[0] & parts[1]]
+    pix = (lab[comp] * np.array([0.5, 1.0, 1.0])).astype(np.float32)
+    k = min(cfg.colour_groups, len(pix) // cfg.colour_min_region)
+    regions = np.zeros(comp.shape, np.int32)
+    if k < 2:
+        regions[comp] = 1
+        return regions, 1
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
+    cv2.setRNGSeed(cfg.seed)
+    _, assign, _ = cv2.kmeans(pix, k, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
+    colours = np.zeros(comp.shape, np.int32)
+    colours[comp] = assign.ravel() + 1
+    n = 0
+    for c in range(1, k + 1):
+        lab_c, cnt = ndimage.label(colours == c)
+        regions[lab_c > 0] = lab_c[lab_c > 0] + n
+        n += cnt
+    sizes = np.bincount(regions.ravel(), minlength=n + 1)
+    for i in np.argsort(sizes[1:]) + 1:  # smallest first: specks join their surroundings
+        own = regions == i
+        if not 0 < own.sum() < cfg.colour_min_region:
+            continue
+        near = regions[ndimage.binary_dilation(own) & ~own]
+        near = near[near > 0]
+        regions[own] = np.bincount(near).argmax() if len(near) else 0
+    ids = np.unique(regions[regions > 0])
+    lut = np.zeros(n + 1, np.int32)
+    lut[ids] = np.arange(1, len(ids) + 1)
+    return lut[regions], len(ids)
+
+
+def _concave_seam(a: np.ndarray, b: np.ndarray, points: np.ndarray, normals: np.ndarray, min_bend: float, ndimage
+                  ) -> bool | None:
+    """Whether the seam where masks ``a`` and ``b`` meet is one object meeting another; None: they do not meet.
+
+    A concave bend of at least ``min_bend`` degrees (the foot of a can on the box below it, a
+    mug against a drill) or a depth edge (no normals along the seam) is two objects; a convex
+    or flat seam (the rim of a can, the print on a box) is one.
+    """
+    side = [ndimage.binary_dilation(b, iterations=2) & a, ndimage.binary_dilation(a, iterations=2) & b]
     if min(x.sum() for x in side) < 3:
-        return [comp]
+        return None
     has_normal = [x & (normals[..., 2] != 0) for x in side]
     if min(h.sum() / x.sum() for h, x in zip(has_normal, side)) < 0.3:
-        return parts  # the parts meet at a depth edge (no normals there): two surfaces, two objects
+        return True
     n = [normals[h].mean(axis=0) for h in has_normal]
     c = [points[h].mean(axis=0) for h in has_normal]
     bend = np.degrees(np.arccos(np.clip(n[0] @ n[1] / (np.linalg.norm(n[0]) * np.linalg.norm(n[1]) + 1e-12), -1, 1)))
-    if (n[1] - n[0]) @ (c[1] - c[0]) >= 0 or bend < cfg.colour_crease_deg:
+    return bool((n[1] - n[0]) @ (c[1] - c[0]) < 0 and bend >= min_bend)
+
+
+def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
+                     ) -> list[np.ndarray]:
+    """One component mask split into objects: colour regions joined unless distinct and meeting at a concave seam.
+
+    Regions of similar colour, or meeting at a flat or convex seam (a pattern, a label), are
+    one object; two distinct colours meeting at a concave seam or a depth edge are two.
+    """
+    if comp.sum() < 2 * cfg.colour_min_region:
         return [comp]
-    return parts
+    regions, n = _colour_regions(comp, lab, cfg, ndimage)
+    if n < 2:
+        return [comp]
+    masks = [regions == i for i in range(1, n + 1)]
+    means = [np.median(lab[m], axis=0) * np.array([0.5, 1.0, 1.0]) for m in masks]
+    parent = list(range(n))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        grown = ndimage.binary_dilation(masks[i], iterations=2)
+        for j in {int(x) - 1 for x in np.unique(regions[grown]) if x and x - 1 > i}:
+            if root(i) == root(j):
+                continue
+            delta = np.linalg.norm(means[i] - means[j])
+            # the more two colours differ, the less bend it takes to believe they are two objects
+            min_bend = cfg.colour_crease_deg * cfg.colour_split_delta / max(delta, 1e-6)
+            if delta >= cfg.colour_split_delta and _concave_seam(masks[i], masks[j], points, normals, min_bend, ndimage):
+                continue
+            parent[root(j)] = root(i)
+    groups: dict[int, np.ndarray] = {}
+    for i, m in enumerate(masks):
+        groups[root(i)] = groups.get(root(i), np.zeros_like(comp)) | m
+    return list(groups.values())
 
 
 def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, valid: np.ndarray,
@@ -236,12 +291,47 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     if not out.any():
         return out
     on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
-    return _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
+    labels = _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
+    return _fill_floors(labels, valid & (height < cfg.core_height), cfg, ndimage)
+
+
+def _fill_floors(labels: np.ndarray, low: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
+    """Give each object the low pixels it encloses in the image (a bowl's floor, taken for the table).
+
+    A bowl seen from above shows its floor at the table's height, and the rim in front of it
+    is thin: the floor is not a hole of the object, only of its convex hull. Low pixels inside
+    the hull whose surroundings are mostly the object (``floor_share``) are its floor.
+    """
+    cv2 = require("cv2", "floor filling", "opencv-python-headless")
+    out = labels.copy()
+    for i, box in enumerate(ndimage.find_objects(labels), 1):
+        if box is None:
+            continue
+        sl = _grow_box(box, 2, labels.shape)
+        own = labels[sl] == i
+        rows, cols = np.nonzero(own)
+        hull = np.zeros(own.shape, np.uint8)
+        cv2.fillConvexPoly(hull, cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32)), 1)
+        pieces, count = ndimage.label(hull.astype(bool) & low[sl] & (labels[sl] == 0))
+        for j in range(1, count + 1):
+            piece = pieces == j
+            ring = ndimage.binary_dilation(piece, iterations=2) & ~piece
+            if ring.any() and (labels[sl][ring] == i).mean() >= cfg.floor_share:
+                out[sl][piece] = i
+    return out
 
 
 def _grow_box(box: tuple[slice, slice], r: int, shape: tuple[int, int]) -> tuple[slice, slice]:
     """A ``find_objects`` box grown by ``r`` pixels, clipped to the image."""
     return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
+
+
+def _solidity(mask: np.ndarray) -> float:
+    """Area of ``mask`` over the area of its convex hull in the image."""
+    cv2 = require("cv2", "shape analysis", "opencv-python-headless")
+    rows, cols = np.nonzero(mask)
+    hull = cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32))
+    return len(rows) / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0, 1.0)
 
 
 def _support_region(on_support: np.ndarray, ndimage) -> np.ndarray:
@@ -312,6 +402,15 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta]
         if hosts:
             parent[root(i)] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
+    area = {i: int((labels == i).sum()) for i in stats}
+    for i in stats:
+        # a smaller part of the host's colour, no higher, that fills in the host's outline is part of
+        # it (a bowl's front wall cut off from its inside at the rim); a neighbour that sticks out is not
+        hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.nest_tol
+                 and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
+                 and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop]
+        if hosts and root(i) != root(hosts[0]):
+            parent[root(i)] = root(max(hosts, key=lambda j: area[j]))
     for i in stats:
         if enclosed[i]:  # a part surrounded by others (a tray's floor inside its rim pieces) joins them all
             for j in adjacent[i]:

@@ -51,6 +51,7 @@ class DeformConfig:
     truncate: float = 0.02  #: correspondences farther than this (m) are ignored
     w_support: float = 1.0  #: weight keeping the resting contact patch on the support plane
     contact_band: float = 0.005  #: template vertices this close (m) to the support are its contact patch
+    sink_band: float = 0.02  #: m; vertices this close to the support are kept from sinking below it
     min_points: int = 50  #: below this many observed points a frame keeps the previous shape
 
 
@@ -153,18 +154,27 @@ class _Graph:
         nodes, nodes_idx, weights, edges = _node_graph(rest, cfg)
         self.rest = torch.from_numpy(rest.copy())
         self.g = torch.from_numpy(nodes.copy())
+        # x_v = sum_k w_vk (R_k (rest_v - g_k) + g_k + t_k) = (sum_k w_vk R_k) rest_v + sum_k w_vk (g_k + t_k - R_k g_k):
+        # one blended affine map per vertex, built from a (V, k, 12) gather of the nodes' maps
         self.idx = torch.from_numpy(nodes_idx)
         self.w = torch.from_numpy(weights)
         self.e = torch.from_numpy(edges)
         self.faces = faces
         self.n_nodes = len(nodes)
 
-    def deform(self, rot, trans):
-        """World vertices for node rotations (N, 3) axis-angle and translations (N, 3)."""
+    def subset(self, rows):
+        """Blend weights and rest positions of the vertices ``rows`` (S,), for :meth:`deform`."""
+        return self.idx[rows], self.w[rows], self.rest[rows]
+
+    def deform(self, rot, trans, subset=None):
+        """World vertices (all, or a :meth:`subset`) for node rotations (N, 3) axis-angle and translations (N, 3)."""
+        import torch
+
         R = _rodrigues(rot)
-        local = self.rest[:, None, :] - self.g[self.idx]  # (V, k, 3)
-        moved = (R[self.idx] @ local[..., None])[..., 0] + self.g[self.idx] + trans[self.idx]
-        return (self.w[..., None] * moved).sum(dim=1)
+        affine = torch.cat([R.reshape(-1, 9), self.g + trans - (R @ self.g[..., None])[..., 0]], dim=1)  # (N, 12)
+        idx, w, rest = (self.idx, self.w, self.rest) if subset is None else subset
+        blend = (w[..., None] * affine[idx]).sum(dim=1)  # (V, 12)
+        return (blend[:, :9].reshape(-1, 3, 3) @ rest[..., None])[..., 0] + blend[:, 9:]
 
     def regulariser(self, rot, trans):
         """Sumner et al. 2007: each node's transform predicts its neighbours (stretch is penalised)."""
@@ -193,7 +203,6 @@ def _fit_frame(graph, state, points, cam_center, cfg, support=None, contact=None
     if support is not None:
         n_sup = torch.tensor(support[0], dtype=torch.float64)
         d_sup = float(support[1])
-        contact_t = torch.as_tensor(contact if contact is not None else [], dtype=torch.long)
     opt = torch.optim.LBFGS([rot, trans], max_iter=cfg.inner_iterations, line_search_fn="strong_wolfe")
     for _ in range(cfg.outer_iterations):
         with torch.no_grad():
@@ -202,31 +211,40 @@ def _fit_frame(graph, state, points, cam_center, cfg, support=None, contact=None
         # observed point -> nearest deformed vertex, point-to-plane along that vertex normal
         d_pv, vi = cKDTree(cur).query(points)
         keep = d_pv < cfg.truncate
-        vi_t = torch.from_numpy(vi[keep])
         p_keep = pts_t[keep]
         n_keep = torch.from_numpy(normals[vi[keep]])
         # camera-facing vertex -> nearest observed point (the seen side must reach the data)
         facing = np.einsum("ij,ij->i", normals, cam_center - cur) > 0
         d_vp, pi = pts_tree.query(cur[facing])
         close = d_vp < cfg.truncate
-        vis_t = torch.from_numpy(np.flatnonzero(facing)[close])
         target_t = pts_t[torch.from_numpy(pi[close])]
         n_data = max(int(keep.sum()), 1)
         n_vis = max(int(close.sum()), 1)
+        # only the vertices some term looks at are deformed inside the optimiser: the data terms'
+        # correspondences, the contact patch, and those near the support (the only ones that can sink)
+        used = [vi[keep], np.flatnonzero(facing)[close]]
+        if support is not None:
+            used += [np.asarray(contact, np.int64), np.flatnonzero(cur @ support[0] + support[1] < cfg.sink_band)]
+        rows = np.unique(np.concatenate(used)) if sum(map(len, used)) else np.zeros(1, np.int64)
+        at = lambda ids, rows=rows: torch.from_numpy(np.searchsorted(rows, np.asarray(ids, np.int64)))  # noqa: E731
+        terms = dict(subset=graph.subset(torch.from_numpy(rows)), points=p_keep, normals=n_keep, near=at(vi[keep]),
+                     n_data=n_data, visible=at(np.flatnonzero(facing)[close]), targets=target_t, n_vis=n_vis,
+                     contact=at(contact if contact is not None else []))
 
-        def closure():
+        def closure(terms=terms):
             opt.zero_grad()
-            x = graph.deform(rot, trans)
-            plane = ((p_keep - x[vi_t]) * n_keep).sum(dim=1)
-            loss = (plane**2).sum() / n_data
-            loss = loss + cfg.w_model_to_data * ((x[vis_t] - target_t) ** 2).sum() / n_vis
+            x = graph.deform(rot, trans, terms["subset"])
+            plane = ((terms["points"] - x[terms["near"]]) * terms["normals"]).sum(dim=1)
+            loss = (plane**2).sum() / terms["n_data"]
+            loss = loss + cfg.w_model_to_data * ((x[terms["visible"]] - terms["targets"]) ** 2).sum() / terms["n_vis"]
             loss = loss + cfg.w_smooth * graph.regulariser(rot, trans)
-            loss = loss + cfg.w_temporal * (((trans - prev_trans) ** 2).sum() + cfg.w_temporal_rotation * ((rot - prev_rot) ** 2).sum()) / graph.n_nodes
+            loss = loss + cfg.w_temporal * (((trans - prev_trans) ** 2).sum()
+                                            + cfg.w_temporal_rotation * ((rot - prev_rot) ** 2).sum()) / graph.n_nodes
             if support is not None:
                 height = x @ n_sup + d_sup
-                loss = loss + cfg.w_support * (torch.clamp(height, max=0.0) ** 2).mean()
-                if len(contact_t):
-                    loss = loss + cfg.w_support * (height[contact_t] ** 2).mean()
+                loss = loss + cfg.w_support * (torch.clamp(height, max=0.0) ** 2).sum() / len(graph.rest)
+                if len(terms["contact"]):
+                    loss = loss + cfg.w_support * (height[terms["contact"]] ** 2).mean()
             loss.backward()
             return loss
 
@@ -266,6 +284,20 @@ def track_deformable(
         raise ValueError(f"masks must be (T={T}, H, W), got {masks.shape}")
     import torch
 
+    # the tensors are small (hundreds of nodes, a few thousand vertices): on a shared CPU every
+    # op's hand-off to a second intra-op thread costs milliseconds, far more than the op itself
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _track(seq, camera, masks, template, anchor, pose_anchor, support, cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _track(seq, camera, masks, template, anchor, pose_anchor, support, cfg) -> DeformResult:
+    import torch
+
+    T = len(seq)
     verts0 = template.vertices
     world0 = verts0 @ pose_anchor[:3, :3].T + pose_anchor[:3, 3]
     graph = _Graph(world0, template.faces, cfg)

@@ -39,11 +39,11 @@ class MotionConfig:
     shape_percentile: float = 90.0  #: of observed-point-to-posed-surface distances, the per-frame rigid-fit residual
     tau_shape: float = 0.006  #: m; a rigid-fit residual this far above the anchor frame's means the shape changed
     tau_shape_rel: float = 0.04  #: or this fraction of the object's size, whichever is larger
-    shape_share: float = 0.12  #: share of observed frames (at least ``shape_min_frames``) that must exceed it
+    shape_share: float = 0.28  #: share of observed frames (at least ``shape_min_frames``) that must exceed it
     shape_min_frames: int = 3  #: a shape change lasts; fewer frames are a segmentation or tracking glitch
     shape_points: int = 2000  #: observed points per frame used for the rigid-fit residual
     free_space_margin: float = 0.01  #: m; the camera sees this far past the posed mesh: the mesh is not there
-    tau_free_space: float = 0.10  #: rise of the share of the posed mesh's pixels seen through that means deformation
+    tau_free_space: float = 0.05  #: rise of the share of the posed mesh's pixels seen through that means deformation
 
 
 @dataclass(frozen=True)

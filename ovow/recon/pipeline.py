@@ -242,8 +242,12 @@ def _support_for(track: Track, others: list[Track], seq, camera: Camera, support
 
 
 def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns: dict, config: ReconConfig,
-                    timings: dict) -> tuple[Instance, dict]:
-    """Mesh, track and classify one instance; returns it with its meta record."""
+                    timings: dict, ground: Ground | None = None) -> tuple[Instance, dict]:
+    """Mesh, track and classify one instance; returns it with its meta record.
+
+    ``support`` is the plane the mesh is filled down to (for a stacked object, its own bottom);
+    ``ground`` the scene's support plane, which a deformable object may touch but not sink into.
+    """
     masks, anchor = tr.masks, tr.anchor
 
     def timed(name, fn, *args, **kwargs):
@@ -274,7 +278,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
-        deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor)
+        deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor, support=ground)
         poses, vertices = deformed.poses, deformed.vertices
     inst = Instance(tr.label, motion, mesh, poses, vertices=vertices, description=tr.description)
     record = {
@@ -410,7 +414,7 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
     for tr in progress(dec.tracks, "objects", total=len(dec.tracks)):
         sup = _support_for(tr, dec.tracks, seq, camera, support)
         try:
-            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, timings)
+            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support)
         except ReconstructionError as exc:
             warnings.append(f"{tr.label}: dropped, {exc}")
             continue

@@ -12,9 +12,11 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
    So a chair behind the table, the floor and the walls are background.
 3. **Components** per frame on the organised point grid (:mod:`ovow.recon.components`):
    pixels separated by a depth jump or a concave crease (two objects touching, one
-   stacked on another) do not connect; a component whose colours form two distinct,
-   coherent regions meeting at a concave seam is split in two (touching objects at the
-   same depth); parts of one object seen apart are joined again.
+   stacked on another) do not connect, nor do pixels within ``core_height`` of the
+   support (the blurred feet of objects standing close); a component's colour regions
+   of distinct colours meeting at a concave seam are split apart (touching objects at the
+   same depth); parts of one object seen apart are joined again; what does not stand on
+   the table (in 3D and in the image) is dropped.
 4. **Tracking**: components are matched to the instances of the previous frames by 3D
    overlap after a constant-velocity prediction, with the Hungarian method
    (``scipy.optimize.linear_sum_assignment``), then by centroid distance; a second piece
@@ -57,6 +59,8 @@ class SegmentConfig:
     jump_rel: float = 0.03
     core_height: float = 0.02  #: m above the support: lower pixels (an object's foot) do not connect two objects
     crease_deg: float = 35.0  #: concave bend (deg) between normals that separates touching objects
+    solidity_drop: float = 0.05  #: a same-coloured part joins a larger one if their union is nearly as convex (image)
+    floor_share: float = 0.6  #: low pixels inside an object's image hull whose border is this much the object are its floor
     enclosed_share: float = 0.6  #: a part whose image border is this much other parts is inside them
     nest_tol: float = 0.01  #: m: a part within this of another's top and above its bottom is inside it
     touch_height: float = 0.03  #: m: a component reaching this close to the support rests on it
@@ -66,7 +70,8 @@ class SegmentConfig:
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
-    colour_coherence: float = 0.85  #: share of each colour group in its largest connected region
+    colour_groups: int = 4  #: k of the k-means colour groups a component is split into before joining
+    colour_min_region: int = 30  #: px (working resolution): smaller colour regions join their surroundings
     colour_crease_deg: float = 10.0  #: a colour seam splits only where the surface bends concavely this much
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
