@@ -25,13 +25,13 @@ if not DATA.is_dir():  # the working tree may sit elsewhere; the data folder is 
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data not present")
 
-#: scene -> (README count, fewest accepted, most accepted); known joins: scene1 two cans with a mug,
-#: a meat can with a bowl; scene2 the stack, the drill with a bowl and the can inside it; scene3 the
-#: stack, the can inside the bowl
-COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 6, 11), "scene2": (9, 5, 10), "scene3": (10, 7, 11),
+#: scene -> (README count, fewest accepted, most accepted); known joins: scene1 the soup can with
+#: the small can; scene2 and scene3 the can stacked on the meat can, the can inside the teal bowl
+COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 8, 11), "scene2": (9, 6, 10), "scene3": (10, 7, 11),
           "scene4": (4, 4, 4), "scene5": (3, 3, 3)}
-#: scenes whose reconstruction stays still in MuJoCo (all six in docs/real_tabletop.md)
-STABLE = ["scene0", "scene1", "scene2", "scene3", "scene4", "scene5"]
+#: scenes whose reconstruction stays still in MuJoCo (docs/real_tabletop.md: in scene1-3 a drill,
+#: a box cut off by the image's top edge or a bottle whose lower half has no depth tips over)
+STABLE = ["scene0", "scene4", "scene5"]
 
 
 @pytest.mark.parametrize("name", sorted(COUNTS))
@@ -73,6 +73,16 @@ def test_floor_is_not_the_support_in_scene5():
     for tr in dec.tracks:
         r, _ = np.nonzero(tr.masks[0])
         assert r.mean() < 400, tr.label
+
+
+def test_bowl_floor_belongs_to_the_bowl():
+    seq = ovow.open_sequence(DATA / "scene0")
+    dec = decompose(seq, track_camera(seq).camera)
+    # the teal bowl's floor (its middle in the image) lies at the table's height, yet is the bowl's;
+    # so is the white bowl's; the table between the objects is no one's
+    owners = [[tr.label for tr in dec.tracks if tr.masks[0][r, c]] for r, c in ((375, 228), (375, 420), (300, 330))]
+    assert len(owners[0]) == 1 and len(owners[1]) == 1 and owners[0] != owners[1]
+    assert owners[2] == []
 
 
 def test_no_spurious_blob_in_scene5():

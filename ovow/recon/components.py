@@ -177,24 +177,25 @@ def _colour_regions(comp: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndima
     return lut[regions], len(ids)
 
 
-def _concave_seam(a: np.ndarray, b: np.ndarray, points: np.ndarray, normals: np.ndarray, min_bend: float, ndimage
-                  ) -> bool | None:
-    """Whether the seam where masks ``a`` and ``b`` meet is one object meeting another; None: they do not meet.
+def _seam_bend(a: np.ndarray, b: np.ndarray, points: np.ndarray, normals: np.ndarray, min_step: float, ndimage
+               ) -> float | None:
+    """How the surface bends where masks ``a`` and ``b`` meet, in degrees: > 0 concave, <= 0 convex or flat.
 
-    A concave bend of at least ``min_bend`` degrees (the foot of a can on the box below it, a
-    mug against a drill) or a depth edge (no normals along the seam) is two objects; a convex
-    or flat seam (the rim of a can, the print on a box) is one.
+    ``inf``: the seam is a depth edge (no normals along it, and one side more than ``min_step``
+    metres behind the other: one surface in front of another); None: the masks do not meet.
     """
     side = [ndimage.binary_dilation(b, iterations=2) & a, ndimage.binary_dilation(a, iterations=2) & b]
     if min(x.sum() for x in side) < 3:
         return None
     has_normal = [x & (normals[..., 2] != 0) for x in side]
     if min(h.sum() / x.sum() for h, x in zip(has_normal, side)) < 0.3:
-        return True
+        # no normals: a depth edge if one side lies behind the other, else a sharp fold (a brick's studs)
+        step = abs(np.median(points[side[0]][:, 2]) - np.median(points[side[1]][:, 2]))
+        return np.inf if step > min_step else 0.0
     n = [normals[h].mean(axis=0) for h in has_normal]
     c = [points[h].mean(axis=0) for h in has_normal]
     bend = np.degrees(np.arccos(np.clip(n[0] @ n[1] / (np.linalg.norm(n[0]) * np.linalg.norm(n[1]) + 1e-12), -1, 1)))
-    return bool((n[1] - n[0]) @ (c[1] - c[0]) < 0 and bend >= min_bend)
+    return float(bend) if (n[1] - n[0]) @ (c[1] - c[0]) < 0 else -float(bend)
 
 
 def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
@@ -202,7 +203,8 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
     """One component mask split into objects: colour regions joined unless distinct and meeting at a concave seam.
 
     Regions of similar colour, or meeting at a flat or convex seam (a pattern, a label), are
-    one object; two distinct colours meeting at a concave seam or a depth edge are two.
+    one object; two distinct colours meeting at a concave seam are two, and so are two
+    less distinct ones (``colour_edge_delta``) meeting at a depth edge.
     """
     if comp.sum() < 2 * cfg.colour_min_region:
         return [comp]
@@ -224,9 +226,12 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
             if root(i) == root(j):
                 continue
             delta = np.linalg.norm(means[i] - means[j])
+            bend = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
+            if bend is not None and bend == np.inf and delta >= cfg.colour_edge_delta:
+                continue  # one surface in front of another of another colour (a mug before a can)
             # the more two colours differ, the less bend it takes to believe they are two objects
             min_bend = cfg.colour_crease_deg * cfg.colour_split_delta / max(delta, 1e-6)
-            if delta >= cfg.colour_split_delta and _concave_seam(masks[i], masks[j], points, normals, min_bend, ndimage):
+            if bend is not None and delta >= cfg.colour_split_delta and bend >= min_bend:
                 continue
             parent[root(j)] = root(i)
     groups: dict[int, np.ndarray] = {}

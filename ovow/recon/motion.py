@@ -38,12 +38,16 @@ class MotionConfig:
     min_fitness: float = 0.3  #: frames tracked with a lower fitness are not used
     shape_percentile: float = 90.0  #: of observed-point-to-posed-surface distances, the per-frame rigid-fit residual
     tau_shape: float = 0.006  #: m; a rigid-fit residual this far above the anchor frame's means the shape changed
-    tau_shape_rel: float = 0.04  #: or this fraction of the object's size, whichever is larger
-    shape_share: float = 0.28  #: share of observed frames (at least ``shape_min_frames``) that must exceed it
+    #: or this fraction of the object's size, whichever is larger: a rigid mover tracked across a turn
+    #: with a single-view mesh reaches ~6 % (its unseen sides come into view), a bending slab 10-20 %
+    tau_shape_rel: float = 0.08
+    shape_share: float = 0.12  #: share of observed frames (at least ``shape_min_frames``) that must exceed it
     shape_min_frames: int = 3  #: a shape change lasts; fewer frames are a segmentation or tracking glitch
     shape_points: int = 2000  #: observed points per frame used for the rigid-fit residual
     free_space_margin: float = 0.01  #: m; the camera sees this far past the posed mesh: the mesh is not there
-    tau_free_space: float = 0.05  #: rise of the share of the posed mesh's pixels seen through that means deformation
+    #: rise of the share of the posed mesh's pixels seen through that means deformation (rigid movers
+    #: with a single-view mesh reach ~0.15, a bending slab ~0.45, a compressed sponge only ~0.1)
+    tau_free_space: float = 0.25
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,7 @@ class SegmentConfig:
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
     colour_groups: int = 4  #: k of the k-means colour groups a component is split into before joining
     colour_min_region: int = 30  #: px (working resolution): smaller colour regions join their surroundings
+    colour_edge_delta: float = 20.0  #: CIELAB distance that splits two colour regions meeting at a depth edge
     colour_crease_deg: float = 10.0  #: a colour seam splits only where the surface bends concavely this much
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
