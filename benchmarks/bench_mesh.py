@@ -15,6 +15,7 @@ import argparse
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -62,21 +63,26 @@ def compare(mesh, pose, gt_mesh, gt_pose) -> tuple[float, float, float]:
     return float(iou), float(0.5 * (d_ab.mean() + d_ba.mean())), float(f)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse_args(doc: str, seeds: list[int]) -> argparse.Namespace:
+    """Command line shared by the stage benchmarks (``doc``: the script's docstring)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--frames", type=int, default=108)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
+    parser.add_argument("--seeds", type=int, nargs="+", default=seeds)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", type=Path, default=None, help="where scenes are generated (default: a temp dir)")
-    args = parser.parse_args()
+    return parser.parse_args()
 
+
+def objects(args: argparse.Namespace, prefix: str) -> Iterator[tuple]:
+    """Yield ``(seed, seq, gt, inst, masks, anchor)`` for every object the pipeline keeps.
+
+    ``masks`` (T, H, W) bool are the ground-truth masks of ``inst``; ``anchor`` its largest-mask frame.
+    """
     import ovow
     from ovow.io.sequence import open_sequence
-    from ovow.recon.mesh import reconstruct_mesh
 
-    root = args.out or Path(tempfile.mkdtemp(prefix="ovow_bench_mesh_"))
-    rows = []
+    root = args.out or Path(tempfile.mkdtemp(prefix=prefix))
     for seed in args.seeds:
         d = scene_dir(root, seed, args.size, args.frames)
         seq = open_sequence(d)
@@ -87,17 +93,25 @@ def main() -> None:
             areas = masks.sum(axis=(1, 2))
             if areas.max() < 200:  # tau_area: the pipeline drops these
                 continue
-            anchor = int(np.argmax(areas))
-            times = []
-            for _ in range(args.repeat):
-                t0 = time.perf_counter()
-                mesh, pose = reconstruct_mesh(seq, gt.camera, masks, anchor, support=gt.ground)
-                times.append(time.perf_counter() - t0)
-            iou, dist, f = compare(mesh, pose, inst.mesh, inst.poses[anchor])
-            rows.append((statistics.median(times), iou, dist, f, mesh.watertight))
-            print(f"seed {seed} {RECIPES[seed % len(RECIPES)]['layout']:9s} {inst.label:12s} "
-                  f"{rows[-1][0]:6.2f} s  IoU {iou:.3f}  dist {dist * 1000:5.2f} mm  F@1cm {f:.3f}  "
-                  f"V {len(mesh.vertices)}  watertight {mesh.watertight}", flush=True)
+            yield seed, seq, gt, inst, masks, int(np.argmax(areas))
+
+
+def main() -> None:
+    args = parse_args(__doc__, [0, 1, 2, 3, 4, 5])
+    from ovow.recon.mesh import reconstruct_mesh
+
+    rows = []
+    for seed, seq, gt, inst, masks, anchor in objects(args, "ovow_bench_mesh_"):
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            mesh, pose = reconstruct_mesh(seq, gt.camera, masks, anchor, support=gt.ground)
+            times.append(time.perf_counter() - t0)
+        iou, dist, f = compare(mesh, pose, inst.mesh, inst.poses[anchor])
+        rows.append((statistics.median(times), iou, dist, f, mesh.watertight))
+        print(f"seed {seed} {RECIPES[seed % len(RECIPES)]['layout']:9s} {inst.label:12s} "
+              f"{rows[-1][0]:6.2f} s  IoU {iou:.3f}  dist {dist * 1000:5.2f} mm  F@1cm {f:.3f}  "
+              f"V {len(mesh.vertices)}  watertight {mesh.watertight}", flush=True)
     t, iou, dist, f, wt = (np.array(c, float) for c in zip(*rows))
     print(f"\n{len(rows)} objects ({args.size} px, {args.frames} frames): median {np.median(t):.2f} s/object, "
           f"total {t.sum():.1f} s; mean IoU {iou.mean():.3f}, mean dist {dist.mean() * 1000:.2f} mm, "

@@ -11,61 +11,38 @@ objects with a continuous rotational symmetry (``ovow.bench.shapes.symmetry_axis
 
 from __future__ import annotations
 
-import argparse
 import statistics
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
-from bench_mesh import scene_dir
+from bench_mesh import objects, parse_args
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=512)
-    parser.add_argument("--frames", type=int, default=108)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=None, help="where scenes are generated (default: a temp dir)")
-    args = parser.parse_args()
-
-    import ovow
+    args = parse_args(__doc__, [3, 5])
     from ovow.bench.shapes import symmetry_axis
-    from ovow.io.sequence import open_sequence
     from ovow.recon.mesh import reconstruct_mesh
     from ovow.recon.track import track_instance
     from ovow.scene import invert_se3
 
-    root = args.out or Path(tempfile.mkdtemp(prefix="ovow_bench_track_"))
     rows = []
-    for seed in args.seeds:
-        d = scene_dir(root, seed, args.size, args.frames)
-        seq = open_sequence(d)
-        gt = ovow.load(d / "gt")
-        ids = np.stack([f.mask for f in seq])
-        for k, inst in enumerate(gt.instances):
-            masks = ids == k + 1
-            areas = masks.sum(axis=(1, 2))
-            if areas.max() < 200:
-                continue
-            anchor = int(np.argmax(areas))
-            mesh, pose = reconstruct_mesh(seq, gt.camera, masks, anchor, support=gt.ground)
-            times = []
-            for _ in range(args.repeat):
-                t0 = time.perf_counter()
-                result = track_instance(seq, gt.camera, masks, mesh, anchor, pose)
-                times.append((time.perf_counter() - t0) / len(seq))
-            # the reconstructed object frame sits at a fixed offset from the true one
-            expected = inst.poses @ (invert_se3(inst.poses[anchor]) @ pose)
-            t_err = np.linalg.norm(result.poses[:, :3, 3] - expected[:, :3, 3], axis=1)
-            R = np.einsum("tji,tjk->tik", result.poses[:, :3, :3], expected[:, :3, :3])
-            r_err = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-            symmetric = symmetry_axis(inst.mesh.vertices, inst.mesh.faces) is not None
-            rows.append((statistics.median(times), str(inst.motion), np.median(t_err), np.median(r_err), symmetric))
-            print(f"seed {seed} {inst.label:12s} {inst.motion!s:7s} {rows[-1][0] * 1000:6.1f} ms/frame  "
-                  f"t_err {np.median(t_err) * 1000:5.2f} mm  r_err {np.median(r_err):6.2f} deg"
-                  f"{' (symmetric)' if symmetric else ''}  reregistered {len(result.reregistered)}", flush=True)
+    for seed, seq, gt, inst, masks, anchor in objects(args, "ovow_bench_track_"):
+        mesh, pose = reconstruct_mesh(seq, gt.camera, masks, anchor, support=gt.ground)
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            result = track_instance(seq, gt.camera, masks, mesh, anchor, pose)
+            times.append((time.perf_counter() - t0) / len(seq))
+        # the reconstructed object frame sits at a fixed offset from the true one
+        expected = inst.poses @ (invert_se3(inst.poses[anchor]) @ pose)
+        t_err = np.linalg.norm(result.poses[:, :3, 3] - expected[:, :3, 3], axis=1)
+        R = np.einsum("tji,tjk->tik", result.poses[:, :3, :3], expected[:, :3, :3])
+        r_err = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        symmetric = symmetry_axis(inst.mesh.vertices, inst.mesh.faces) is not None
+        rows.append((statistics.median(times), str(inst.motion), np.median(t_err), np.median(r_err), symmetric))
+        print(f"seed {seed} {inst.label:12s} {inst.motion!s:7s} {rows[-1][0] * 1000:6.1f} ms/frame  "
+              f"t_err {np.median(t_err) * 1000:5.2f} mm  r_err {np.median(r_err):6.2f} deg"
+              f"{' (symmetric)' if symmetric else ''}  reregistered {len(result.reregistered)}", flush=True)
     ms = np.array([r[0] for r in rows]) * 1000
     rigid = [r for r in rows if r[1] == "rigid"]
     print(f"\n{len(rows)} objects ({args.size} px, {args.frames} frames): median {np.median(ms):.1f} ms/frame/object, "

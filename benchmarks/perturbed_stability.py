@@ -30,24 +30,13 @@ import time
 import numpy as np
 
 from ovow.errors import OvowError
-from ovow.physics.assemble import assemble
+from ovow.physics.assemble import assemble, shift_z
 from ovow.physics.verify import verify
 from ovow.scene import Motion, Scene, invert_se3, make_pose
 from ovow.synth.compose import compose
 from ovow.synth.config import SynthConfig
 
 KINDS = ("lift", "sink", "tilt", "stack")
-
-
-def _moved(scene: Scene, label: str, dz: float) -> Scene:
-    instances = []
-    for inst in scene.instances:
-        if inst.label == label:
-            poses = inst.poses.copy()
-            poses[:, 2, 3] += dz
-            inst = dataclasses.replace(inst, poses=poses)
-        instances.append(inst)
-    return scene.with_instances(instances)
 
 
 def _tilted(scene: Scene, degrees: float, rng: np.random.Generator) -> Scene:
@@ -83,17 +72,17 @@ def perturbed_case(index: int, n_frames: int) -> tuple[Scene, Scene, dict]:
     info = {"case": index, "seed": seed, "kind": kind, "motion": motion, "layout": layout}
     if kind == "lift":
         label, dz = str(rng.choice(candidates)), float(rng.uniform(0.01, 0.05))
-        scene, info["object"], info["dz_m"] = _moved(scene, label, dz), label, dz
+        scene, info["object"], info["dz_m"] = shift_z(scene, {label: dz}), label, dz
     elif kind == "sink":
         label, dz = str(rng.choice(candidates)), -float(rng.uniform(0.01, 0.03))
-        scene, info["object"], info["dz_m"] = _moved(scene, label, dz), label, dz
+        scene, info["object"], info["dz_m"] = shift_z(scene, {label: dz}), label, dz
     elif kind == "tilt":
         degrees = float(rng.uniform(5.0, 10.0))
         scene, info["tilt_deg"] = _tilted(scene, degrees, rng), degrees
     else:
         top = next(iter(scene.meta["support"]))
         dz = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.01, 0.02))
-        scene, info["object"], info["dz_m"] = _moved(scene, top, dz), top, dz
+        scene, info["object"], info["dz_m"] = shift_z(scene, {top: dz}), top, dz
     return gt, scene, info
 
 

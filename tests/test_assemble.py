@@ -12,22 +12,10 @@ from scipy.spatial.transform import Rotation
 
 from ovow.cli import main
 from ovow.errors import AssemblyError, OvowError
-from ovow.physics.assemble import assemble, smooth_corrections
+from ovow.physics.assemble import assemble, shift_z, smooth_corrections
 from ovow.physics.config import AssemblyConfig
 from ovow.scene import Camera, Instance, Mesh, Motion, Scene, invert_se3, make_pose
 from ovow.synth.toy import look_at, toy_scene
-
-
-def _shift(scene: Scene, label: str, dz) -> Scene:
-    """``label`` moved by dz (scalar or (T,) array, metres) along +Z."""
-    instances = []
-    for inst in scene.instances:
-        if inst.label == label:
-            poses = inst.poses.copy()
-            poses[:, 2, 3] += dz
-            inst = dataclasses.replace(inst, poses=poses)
-        instances.append(inst)
-    return scene.with_instances(instances)
 
 
 def _moved(scene: Scene, T: np.ndarray) -> Scene:
@@ -90,7 +78,7 @@ def test_ground_truth_scene_is_left_in_place(toy):
 
 def test_lifted_and_sunk_static_objects_come_to_the_ground(toy):
     lifted, sunk = toy.labels[1], toy.labels[2]
-    scene = _shift(_shift(toy, lifted, 0.04), sunk, -0.02)
+    scene = shift_z(toy, {lifted: 0.04, sunk: -0.02})
     out = assemble(scene)
     rec = out.meta["assembly"]
     eps = rec["tolerances_m"]["eps"]
@@ -109,7 +97,7 @@ def test_lifted_and_sunk_static_objects_come_to_the_ground(toy):
 
 def test_delta_max_caps_static_settling_when_asked(toy):
     label = toy.labels[1]
-    scene = _shift(toy, label, 0.05)
+    scene = shift_z(toy, {label: 0.05})
     out = assemble(scene, cap_static=True, n_asm=1)
     cap = out.meta["assembly"]["tolerances_m"]["delta_max"]
     assert out.meta["assembly"]["objects"][label]["drop_m"] == pytest.approx(cap, rel=1e-6)
@@ -177,7 +165,7 @@ def test_dropped_object_stops_on_the_surface_below():
 def _noisy_mover(toy: Scene, sigma: float, seed: int = 0) -> tuple[Scene, str]:
     mover = next(inst.label for inst in toy.instances if inst.motion == Motion.RIGID)
     noise = np.random.default_rng(seed).normal(0.0, sigma, toy.n_frames)
-    return _shift(toy, mover, noise), mover
+    return shift_z(toy, {mover: noise}), mover
 
 
 def _jitter(scene: Scene, label: str) -> float:
@@ -206,7 +194,7 @@ def test_constant_offset_of_a_mover_is_removed_whole():
     mover = next(inst.label for inst in toy.instances if inst.motion == Motion.RIGID)
     # beyond delta_max: an offset, not a flight. ground="scene": with three objects a plane
     # through all three bottoms is as good a floor as z = 0, and only the offset is under test
-    out = assemble(_shift(toy, mover, 0.045), ground="scene")
+    out = assemble(shift_z(toy, {mover: 0.045}), ground="scene")
     rec = out.meta["assembly"]["objects"][mover]
     eps = out.meta["assembly"]["tolerances_m"]["eps"]
     assert rec["offset_m"] == pytest.approx(0.045 - eps, abs=1e-3)
@@ -215,7 +203,7 @@ def test_constant_offset_of_a_mover_is_removed_whole():
     assert np.abs(z_out - z_in).max() < 3e-3
     assert _jitter(out, mover) < 1e-6
     # with the paper's per-frame cap only, it stays in the air
-    capped = assemble(_shift(toy, mover, 0.045), offset_movers=False, n_asm=1, ground="scene")
+    capped = assemble(shift_z(toy, {mover: 0.045}), offset_movers=False, n_asm=1, ground="scene")
     assert _bottom(capped, mover) > 0.02
 
 
@@ -247,7 +235,7 @@ def test_smooth_corrections_respect_the_bound(seed):
 
 def test_input_scene_is_not_changed(toy):
     before = [inst.poses.copy() for inst in toy.instances]
-    assemble(_shift(toy, toy.labels[1], 0.03))
+    assemble(shift_z(toy, {toy.labels[1]: 0.03}))
     for inst, poses in zip(toy.instances, before):
         assert np.array_equal(inst.poses, poses)
 
@@ -271,7 +259,7 @@ def test_overrides_and_errors(toy):
 
 def test_cli_assemble_writes_the_bundle_and_reports(tmp_path, toy, capsys):
     src = tmp_path / "in"
-    _shift(toy, toy.labels[1], 0.03).save(src)
+    shift_z(toy, {toy.labels[1]: 0.03}).save(src)
     np.save(tmp_path / "cloud.npy", np.concatenate([inst.world_vertices(0) for inst in toy.instances]))
     assert main(["assemble", str(src), "-o", str(tmp_path / "out"), "--eps", "0.003", "--cloud", str(tmp_path / "cloud.npy")]) == 0
     printed = capsys.readouterr().out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -10,9 +9,8 @@ import pytest
 
 from ovow.cli import main
 from ovow.errors import OvowError
-from ovow.physics.assemble import assemble
+from ovow.physics.assemble import assemble, shift_z
 from ovow.physics.verify import StabilityReport, verify
-from ovow.scene import Scene
 from ovow.synth.compose import compose
 from ovow.synth.config import SynthConfig
 from ovow.synth.toy import toy_scene
@@ -20,17 +18,6 @@ from ovow.synth.toy import toy_scene
 # the synthetic scenes are settled in MuJoCo on their meshes' convex hulls, so "hull" is
 # the geometry they are at rest on (and the fastest preset)
 HULL = {"collision": "hull", "cache_dir": False}
-
-
-def _shift(scene: Scene, label: str, dz: float) -> Scene:
-    instances = []
-    for inst in scene.instances:
-        if inst.label == label:
-            poses = inst.poses.copy()
-            poses[:, 2, 3] += dz
-            inst = dataclasses.replace(inst, poses=poses)
-        instances.append(inst)
-    return scene.with_instances(instances)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +48,7 @@ def test_generated_scenes_are_stable_and_valid(config):
 
 def test_floating_object_falls_and_is_invalid(boxes):
     label = boxes.labels[1]
-    report = verify(_shift(boxes, label, 0.04), **HULL)
+    report = verify(shift_z(boxes, {label: 0.04}), **HULL)
     row = next(o for o in report.objects if o.label == label)
     assert row.float_gap == pytest.approx(0.04, abs=2e-3)
     assert row.max_displacement == pytest.approx(0.04, abs=0.01)
@@ -73,7 +60,7 @@ def test_floating_object_falls_and_is_invalid(boxes):
 
 def test_sunk_object_is_reported_as_penetrating(boxes):
     label = boxes.labels[0]
-    report = verify(_shift(boxes, label, -0.015), **HULL)
+    report = verify(shift_z(boxes, {label: -0.015}), **HULL)
     row = next(o for o in report.objects if o.label == label)
     assert row.penetration == pytest.approx(0.015, abs=2e-3)
     assert row.float_gap == 0.0
@@ -82,21 +69,21 @@ def test_sunk_object_is_reported_as_penetrating(boxes):
 
 def test_fix_static_welds_static_objects(boxes):
     static = next(inst.label for inst in boxes.instances if inst.motion.value == "static")
-    report = verify(_shift(boxes, static, 0.04), fix_static=True, **HULL)
+    report = verify(shift_z(boxes, {static: 0.04}), fix_static=True, **HULL)
     row = next(o for o in report.objects if o.label == static)
     assert row.max_displacement < 1e-6
     assert report.fix_static and not report.valid
 
 
 def test_assembly_makes_a_perturbed_scene_stable(boxes):
-    scene = _shift(_shift(boxes, boxes.labels[1], 0.035), boxes.labels[2], -0.02)
+    scene = shift_z(boxes, {boxes.labels[1]: 0.035, boxes.labels[2]: -0.02})
     assert not verify(scene, **HULL).valid
     report = verify(assemble(scene), **HULL)
     assert report.stable and report.valid, report.table()
 
 
 def test_thresholds_are_overridable(boxes):
-    scene = _shift(boxes, boxes.labels[1], 0.01)
+    scene = shift_z(boxes, {boxes.labels[1]: 0.01})
     assert verify(scene, **HULL).stable  # a 1 cm fall is within the default 2 cm
     assert not verify(scene, max_displacement=0.005, **HULL).stable
     with pytest.raises(OvowError, match="valid options"):
@@ -154,7 +141,7 @@ def test_deformable_is_reported_by_its_centre(boxes):
 
 def test_cli_verify_reports_unstable_with_exit_code_zero(boxes, tmp_path, capsys):
     src = tmp_path / "scene"
-    _shift(boxes, boxes.labels[1], 0.04).save(src)
+    shift_z(boxes, {boxes.labels[1]: 0.04}).save(src)
     out = tmp_path / "report.json"
     assert main(["verify", str(src), "--collision", "hull", "--no-cache", "--json", str(out), "--seconds", "1"]) == 0
     printed = capsys.readouterr().out

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ovow.recon.geometry import raycasting_scene
 from ovow.scene import Mesh, Scene
 
 #: colour of surfaces without vertex colours or texture (linear 0..1)
@@ -61,22 +62,16 @@ def render(scene: Scene, t: int, *, scale: float = 1.0) -> tuple[np.ndarray, np.
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
         o3d.core.Tensor(K), o3d.core.Tensor(cam.world_to_camera[t]), width, height
     )
-    # one ray-casting scene for all instances: each ray reports the nearest hit and its geometry
-    raycaster = o3d.t.geometry.RaycastingScene()
-    geometry = {}
-    for i, inst in enumerate(scene.instances):
-        gid = raycaster.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(inst.world_vertices(t), np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(inst.mesh.faces, np.uint32)),
-        )
-        geometry[int(gid)] = i
+    # one ray-casting scene for all instances: each ray reports the nearest hit and its geometry (instance index)
+    _, raycaster = raycasting_scene(((inst.world_vertices(t), inst.mesh.faces) for inst in scene.instances),
+                                    "photometric loss (ovow.bench)")
     hit = raycaster.cast_rays(rays)
     t_hit = hit["t_hit"].numpy()
     gids = hit["geometry_ids"].numpy().astype(np.int64)
     prims = hit["primitive_ids"].numpy().astype(np.int64)
     uvs = hit["primitive_uvs"].numpy()
-    for gid, i in geometry.items():
-        mine = np.isfinite(t_hit) & (gids == gid)
+    for i in range(len(scene.instances)):
+        mine = np.isfinite(t_hit) & (gids == i)
         if mine.any():
             ids[mine] = i + 1
             color[mine] = _surface_colors(scene.instances[i].mesh, prims[mine], uvs[mine])

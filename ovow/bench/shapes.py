@@ -14,15 +14,9 @@ import numpy as np
 
 
 def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray):
-    from ovow.errors import require
+    from ovow.recon.geometry import raycasting_scene
 
-    o3d = require("open3d", "volumetric metrics (ovow.bench)")
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)),
-    )
-    return scene
+    return raycasting_scene([(vertices, faces)], "volumetric metrics (ovow.bench)")[1]
 
 
 def _occupancy(scene, points: np.ndarray, rays: int = 1) -> np.ndarray:

@@ -55,6 +55,32 @@ def load_mujoco(scene, **options):
     return _load_mujoco(scene, **options)
 
 
+def write_report(folder: Path, report: dict) -> None:
+    """Write ``report`` as ``folder/export_report.json`` (sorted keys, so equal reports give equal bytes)."""
+    (Path(folder) / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+
+
+def export_one(scene, out, fmt: str, write, *, collision="default", cache_dir=None, hulls: dict | None = None) -> Path:
+    """Decompose ``scene`` (unless ``hulls`` are given) and write one format into the new folder ``out`` atomically.
+
+    ``write(tmp, hulls, cache)`` writes the format's files into the temporary folder ``tmp`` and returns its
+    report entry; a ``collision`` key in that entry becomes the report's ``collision``, otherwise the report
+    describes all of ``hulls``. Returns ``out`` as a :class:`~pathlib.Path`.
+    """
+    from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
+    from ovow.io.atomic import atomic_dir
+
+    cache = resolve_cache_dir(cache_dir)
+    if hulls is None:
+        hulls = scene_hulls(scene, collision, cache_dir=cache)
+    out = Path(out)
+    with atomic_dir(out) as tmp:
+        entry = write(tmp, hulls, cache)
+        collision_info = entry.pop("collision") if "collision" in entry else collision_report(hulls)
+        write_report(tmp, {"format": [fmt], fmt: entry, "collision": collision_info})
+    return out
+
+
 def resolve_formats(formats: str | Iterable[str]) -> list[str]:
     """``"all"``, one name, a comma-separated string or a list -> known format names in :data:`FORMATS` order."""
     if isinstance(formats, str):
@@ -133,6 +159,6 @@ def export(
             seconds[fmt] = time.perf_counter() - start
         report["collision"] = collision_report({label: hulls[label] for label in scene.labels})
         report["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
-        (tmp / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+        write_report(tmp, report)
     report["paths"] = {fmt: str(out / MAIN_FILE[fmt]) for fmt in wanted}
     return report

@@ -27,7 +27,6 @@ the video's poses to ~1e-12 m, not 1e-6 relative.
 from __future__ import annotations
 
 import hashlib
-import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -556,19 +555,12 @@ def to_mjcf(
     Arguments as for :func:`build_spec`. ``out/export_report.json`` records names, masses,
     hull methods, counts and times, fallbacks and warnings.
     """
-    from ovow.export.collision import resolve_cache_dir, scene_hulls
-    from ovow.io.atomic import atomic_dir
+    from ovow.export import export_one
 
-    cache = resolve_cache_dir(cache_dir)
-    if hulls is None:
-        hulls = scene_hulls(scene, collision, cache_dir=cache)
-    out = Path(out)
-    with atomic_dir(out) as tmp:
-        mjcf = write_mjcf(scene, tmp, hulls, frame=frame, fix_static=fix_static, cache_dir=cache, config=config)
-        collision_info = mjcf.pop("collision")
-        report = {"format": ["mjcf"], "mjcf": mjcf, "collision": collision_info}
-        (tmp / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
-    return out / "scene.xml"
+    def write(tmp, hulls, cache):
+        return write_mjcf(scene, tmp, hulls, frame=frame, fix_static=fix_static, cache_dir=cache, config=config)
+
+    return export_one(scene, out, "mjcf", write, collision=collision, cache_dir=cache_dir, hulls=hulls) / "scene.xml"
 
 
 def load_mujoco(

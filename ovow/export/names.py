@@ -80,6 +80,24 @@ def unique_safe_names(labels: Iterable[str]) -> dict[str, str]:
                 names[label] = f"{base}_{_digest(label, width)}"
 
 
+def unique_names_avoiding(labels: Iterable[str], reserved: Iterable[str]) -> dict[str, str]:
+    """:func:`unique_safe_names`, with a name in ``reserved`` renamed ``<name>_obj`` (``_`` appended until free).
+
+    Clashes are resolved in label order, so the result is still a pure function of the labels.
+    """
+    reserved = set(reserved)
+    names = unique_safe_names(labels)
+    taken = set(names.values())
+    for label, name in sorted(names.items()):
+        if name in reserved:
+            new = f"{name}_obj"
+            while new in taken:
+                new += "_"
+            names[label] = new
+            taken.add(new)
+    return names
+
+
 def safe_filename(label: str) -> str:
     """A file-name stem of ASCII ``[A-Za-z0-9_.-]`` (at most :data:`MAX_NAME_LENGTH` characters), never hidden.
 

@@ -151,18 +151,9 @@ def urdf_names(scene: Scene) -> dict[str, str]:
     ``meshes/<name>_hull_NNN.obj``; the two suffixes keep the files of different
     instances apart.
     """
-    from ovow.export.names import unique_safe_names
+    from ovow.export.names import unique_names_avoiding
 
-    names = unique_safe_names(scene.labels)
-    taken = set(names.values())
-    for label, name in sorted(names.items()):
-        if name in RESERVED_NAMES:
-            new = f"{name}_obj"
-            while new in taken:
-                new += "_"
-            names[label] = new
-            taken.add(new)
-    return names
+    return unique_names_avoiding(scene.labels, RESERVED_NAMES)
 
 
 def write_urdf(
@@ -271,16 +262,9 @@ def to_urdf(
 
     ``out/export_report.json`` records the names used and every warning.
     """
-    import json
+    from ovow.export import export_one
 
-    from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
-    from ovow.io.atomic import atomic_dir
+    def write(tmp, hulls, cache):
+        return write_urdf(scene, tmp, hulls, frame=frame, fix_static=fix_static)
 
-    if hulls is None:
-        hulls = scene_hulls(scene, collision, cache_dir=resolve_cache_dir(cache_dir))
-    out = Path(out)
-    with atomic_dir(out) as tmp:
-        report = {"format": ["urdf"], "urdf": write_urdf(scene, tmp, hulls, frame=frame, fix_static=fix_static)}
-        report["collision"] = collision_report(hulls)
-        (tmp / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
-    return out / "scene.urdf"
+    return export_one(scene, out, "urdf", write, collision=collision, cache_dir=cache_dir, hulls=hulls) / "scene.urdf"

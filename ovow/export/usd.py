@@ -49,18 +49,9 @@ _CV_TO_USD = np.diag([1.0, -1.0, -1.0, 1.0])
 
 def usd_names(scene: Scene) -> dict[str, str]:
     """``{label: prim name}``: unique identifiers that avoid :data:`RESERVED_NAMES`."""
-    from ovow.export.names import unique_safe_names
+    from ovow.export.names import unique_names_avoiding
 
-    names = unique_safe_names(scene.labels)
-    taken = set(names.values())
-    for label, name in sorted(names.items()):
-        if name in RESERVED_NAMES:
-            new = f"{name}_obj"
-            while new in taken:
-                new += "_"
-            names[label] = new
-            taken.add(new)
-    return names
+    return unique_names_avoiding(scene.labels, RESERVED_NAMES)
 
 
 def _matrix(pose: np.ndarray):
@@ -419,16 +410,9 @@ def to_usd(
 
     ``out/export_report.json`` records the names used and every warning.
     """
-    import json
+    from ovow.export import export_one
 
-    from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
-    from ovow.io.atomic import atomic_dir
+    def write(tmp, hulls, cache):
+        return write_usd(scene, tmp, hulls, fix_static=fix_static, filename=filename)
 
-    if hulls is None:
-        hulls = scene_hulls(scene, collision, cache_dir=resolve_cache_dir(cache_dir))
-    out = Path(out)
-    with atomic_dir(out) as tmp:
-        report = {"format": ["usd"], "usd": write_usd(scene, tmp, hulls, fix_static=fix_static, filename=filename)}
-        report["collision"] = collision_report(hulls)
-        (tmp / "export_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
-    return out / filename
+    return export_one(scene, out, "usd", write, collision=collision, cache_dir=cache_dir, hulls=hulls) / filename

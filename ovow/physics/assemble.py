@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -72,11 +73,7 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     aligned = apply_alignment(scene, T)
 
     dz, records = _settle(aligned, clouds, diagonal, config)
-    instances = []
-    for inst, shift in zip(aligned.instances, dz):
-        poses = inst.poses.copy()
-        poses[:, 2, 3] += shift
-        instances.append(dataclasses.replace(inst, poses=poses))
+    shifted = shift_z(aligned, dict(zip(aligned.labels, dz)))
     meta = thaw(scene.meta)
     meta["assembly"] = {
         "objects": records,
@@ -85,7 +82,22 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
         "tolerances_m": {k: getattr(config, k) * diagonal for k in ("eps", "delta_max", "tau_contact")},
         "config": dataclasses.asdict(config),
     }
-    return dataclasses.replace(aligned, instances=tuple(instances), meta=meta)
+    return dataclasses.replace(shifted, meta=meta)
+
+
+def shift_z(scene: Scene, dz: Mapping[str, float | np.ndarray]) -> Scene:
+    """A copy of ``scene`` with each instance named in ``dz`` moved by ``dz[label]`` along world +Z.
+
+    ``dz[label]`` is metres: a scalar (every frame) or a (T,) array (per frame). Other instances are kept.
+    """
+    instances = []
+    for inst in scene.instances:
+        if inst.label in dz:
+            poses = inst.poses.copy()
+            poses[:, 2, 3] += dz[inst.label]
+            inst = dataclasses.replace(inst, poses=poses)
+        instances.append(inst)
+    return scene.with_instances(instances)
 
 
 def scene_diagonal(scene: Scene) -> float:

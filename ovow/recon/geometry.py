@@ -7,6 +7,8 @@ integer coordinates, depth along the optical axis in metres, ``0`` where there i
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 from ovow.errors import require
@@ -85,12 +87,21 @@ def sample_surface(mesh: Mesh, n: int, *, seed: int = 0) -> tuple[np.ndarray, np
     return np.asarray(points), np.asarray(tm.face_normals[faces])
 
 
-def _raycasting_scene(meshes: list[Mesh], poses: list[np.ndarray]):
-    o3d = require("open3d", "ray-cast rendering")
+def raycasting_scene(triangles: Iterable[tuple[np.ndarray, np.ndarray]], feature: str = "ray-cast rendering"):
+    """``(open3d, RaycastingScene)`` holding the given triangle meshes; mesh ``i`` gets geometry id ``i``.
+
+    Parameters
+    ----------
+    triangles : ``(vertices, faces)`` pairs: (V, 3) metres, in the frame the rays (or queries) use, and (F, 3) indices
+    feature : what needs Open3D, for the error raised when it is not installed
+    """
+    o3d = require("open3d", feature)
     scene = o3d.t.geometry.RaycastingScene()
-    for mesh, pose in zip(meshes, poses):
-        verts = transform(mesh.vertices, pose).astype(np.float32)
-        scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    for vertices, faces in triangles:
+        scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)),
+        )
     return o3d, scene
 
 
@@ -120,7 +131,7 @@ def render_depth(meshes: list[Mesh], poses: list[np.ndarray], camera: Camera, t:
     depth : (H, W) float32 metres along the optical axis, 0 where no mesh is hit
     ids : (H, W) int32, ``i + 1`` where mesh ``i`` is the first hit, 0 elsewhere
     """
-    o3d, scene = _raycasting_scene(meshes, poses)
+    o3d, scene = raycasting_scene((transform(mesh.vertices, pose), mesh.faces) for mesh, pose in zip(meshes, poses))
     hit = scene.cast_rays(o3d.core.Tensor(_rays(camera, t)))
     # directions have unit camera-Z, so the ray parameter is the depth along the optical axis
     t_hit = hit["t_hit"].numpy()

@@ -37,6 +37,7 @@ from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stag
 from ovow.recon.camera import CameraConfig, CameraResult
 from ovow.recon.mesh import MeshConfig
 from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
+from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
 from ovow.recon.track import TrackConfig, lock_static
 from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3
@@ -421,6 +422,9 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
         rec["stacked"] = sup is not support
         instances.append(inst)
         records[tr.label] = rec
+    with stage("overlaps") as st:
+        instances, overlap_notes = resolve_overlaps(instances, support)
+    timings["overlaps"] = st.seconds
     if not instances:
         warnings.append("no objects found: the scene has zero instances (is anything standing on a visible "
                         "table or floor? is the depth valid?)")
@@ -448,6 +452,7 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
             "dropped": dec.dropped,
         },
         "instances": records,
+        "overlaps": overlap_notes,
         "warnings": [*seq.notes, *warnings],
         "timings": dict(timings),
         "config": jsonable(config.key_parts()),
