@@ -87,3 +87,17 @@ def test_hostile_labels_all_formats_stay_inside_out(tmp_path):
     assert all(p.name.isascii() and len(p.name) <= 100 for p in written)
     assert sorted(report["mjcf"]["names"]) == sorted(labels)
     assert mujoco.MjModel.from_xml_path(str(out / "scene.xml")).nbody == 2 + len(labels)  # world, camera, objects
+
+
+def test_export_straight_from_an_rgbd_folder(tmp_path, monkeypatch):
+    """`ovow export INPUT` on a video folder runs recon + assemble first (DESIGN.md CLI)."""
+    import mujoco
+
+    from ovow.synth import SynthConfig, generate
+
+    monkeypatch.setenv("OVOW_CACHE", str(tmp_path / "cache"))
+    seq = generate(tmp_path / "seq", SynthConfig(seed=2, n_frames=4, size=128, n_objects=3))
+    out = tmp_path / "out"
+    assert main(["export", str(seq), "--format", "mjcf", "-o", str(out), "--collision", "hull"]) == 0
+    model = mujoco.MjModel.from_xml_path(str(out / "scene.xml"))
+    assert model.nkey == 4 and model.nbody >= 3  # world, camera, and at least one object
