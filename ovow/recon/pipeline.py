@@ -40,7 +40,7 @@ from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
 from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
 from ovow.recon.track import TrackConfig, lock_static
-from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3
+from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3, thaw
 
 log = logging.getLogger("ovow.recon")
 
@@ -345,12 +345,12 @@ def reconstruct(source, config: ReconConfig | None = None, *, intrinsics=None, d
     if key_final:
         hit = store.get("scene", key_final)
         if hit is not None:
-            return hit.with_meta(recon={**_thaw(hit.meta.get("recon", {})), "cache": "hit"})
+            return hit.with_meta(recon={**thaw(hit.meta.get("recon", {})), "cache": "hit"})
 
     scene = store.get("scene", key_recon) if key_recon and key_recon != key_final else None
     if scene is None:
         scene, cloud = _run_stages(seq, config, names, warnings, timings)
-        scene = scene.with_meta(recon={**_thaw(scene.meta["recon"]), "cache_key": key_recon})
+        scene = scene.with_meta(recon={**thaw(scene.meta["recon"]), "cache_key": key_recon})
         if key_recon:
             store.put("scene", key_recon, scene)
     else:  # the masks are not cached: every valid pixel goes to the ground search (RANSAC finds the big plane)
@@ -359,23 +359,17 @@ def reconstruct(source, config: ReconConfig | None = None, *, intrinsics=None, d
         scene = _assemble(scene, cloud, timings)
         if key_final != key_recon:
             store.put("scene", key_final, scene)
-    recon = _thaw(scene.meta["recon"])
+    recon = thaw(scene.meta["recon"])
     recon["timings"] = {**recon.get("timings", {}), **timings, "total": time.perf_counter() - t_start}
     recon["seconds_per_frame"] = recon["timings"]["total"] / len(seq)
     recon["cache"] = "miss" if store.root else "off"
     return scene.with_meta(recon=recon)
 
 
-def _thaw(meta):
-    from ovow.scene import thaw
-
-    return thaw(meta)
-
-
 def _assemble(scene: Scene, cloud: np.ndarray, timings: dict) -> Scene:
     """Stage 4 (physics-grounded assembly) when there is something to place."""
     if not scene.instances:
-        recon = _thaw(scene.meta["recon"])
+        recon = thaw(scene.meta["recon"])
         recon["warnings"] = [*recon.get("warnings", []), "assembly skipped: the scene has no instances"]
         return scene.with_meta(recon=recon)
     from ovow.physics.assemble import assemble
