@@ -3,10 +3,12 @@
 Each object's unseen volume is completed on its own (down to its support, by symmetry),
 so where objects stand close or are stacked, two completions can claim the same space,
 and a simulator then pushes them apart violently. The volume two static objects share
-is given to the **lower** one: its sides were observed around the shared region, while
-the upper object's part there is the hallucinated fill below what the camera saw. The
-upper mesh becomes ``upper - lower`` (manifold3d boolean difference), so it ends on the
-lower object's surface, which is what stacking looks like.
+is given to the one with the **lower top**: in a stack that is the object below, whose
+sides were observed around the shared region, while the upper object's part there is the
+fill below what the camera saw; side by side, the taller object's completion is what ran
+into its neighbour. The other mesh becomes ``it - lower`` (manifold3d boolean difference),
+so a stacked object ends on the surface of the one below it. Tops, not bottoms, decide:
+an upper object filled down to the floor has the same bottom as the one it stands on.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ def _cut(manifold3d, upper: Instance, lower: Instance) -> Instance | None:
 
 
 def resolve_overlaps(instances: list[Instance], support: Ground | None) -> tuple[list[Instance], list[str]]:
-    """Static instances with shared volume: the upper one is cut by the lower one.
+    """Static instances with shared volume: the one with the higher top is cut by the other.
 
     Returns the new instance list (same order) and a note per cut made or refused.
     """
@@ -82,12 +84,12 @@ def resolve_overlaps(instances: list[Instance], support: Ground | None) -> tuple
             shared = (mi ^ mj).volume()
             if shared <= MIN_SHARED * min(mi.volume(), mj.volume()):
                 continue
-            upper, lower = (i, j) if (wi @ up).min() > (wj @ up).min() else (j, i)
+            upper, lower = (i, j) if (wi @ up).max() > (wj @ up).max() else (j, i)
             cut = _cut(manifold3d, out[upper], out[lower])
             label_u, label_l = out[upper].label, out[lower].label
             if cut is None:
                 notes.append(f"{label_u} and {label_l} share {shared * 1e6:.0f} cm^3; the cut failed, left as is")
                 continue
             out[upper] = cut
-            notes.append(f"{label_u} cut by {label_l} below it ({shared * 1e6:.0f} cm^3 shared)")
+            notes.append(f"{label_u} cut by {label_l} ({shared * 1e6:.0f} cm^3 shared)")
     return out, notes
