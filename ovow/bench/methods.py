@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ovow.errors import InputError
+from ovow.recon.geometry import backproject
 from ovow.scene import Camera, Ground, Instance, Mesh, Motion, Scene, make_pose
 
 Method = Callable[..., Scene]
@@ -102,13 +103,6 @@ class HullConfig:
     move_deg: float = 5.0
 
 
-def _backproject(depth: np.ndarray, K: np.ndarray, select: np.ndarray) -> np.ndarray:
-    """(N, 3) camera-frame points of the pixels ``select`` (H, W) bool with depth > 0."""
-    v, u = np.nonzero(select & (depth > 0))
-    z = depth[v, u].astype(np.float64)
-    return np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-
-
 def _ground_plane(points: np.ndarray, distance: float) -> tuple[np.ndarray, float]:
     """Plane ``n . x + d = 0`` (camera frame) through the background points, oriented towards the camera."""
     import open3d as o3d
@@ -143,7 +137,7 @@ def _track(seq, label_id: int, K: np.ndarray, start: np.ndarray, config: HullCon
     import open3d as o3d
 
     def cloud(frame):
-        pts = _backproject(frame.depth, K, frame.mask == label_id)
+        pts = backproject(frame.depth, K, frame.mask == label_id)[0]
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
         return pc.voxel_down_sample(config.voxel) if len(pts) else pc
 
@@ -187,12 +181,12 @@ def hull_baseline(seq_dir: Path, *, config: HullConfig | None = None, masks: str
         )
     first = seq[0]
     K = np.asarray(seq.K, np.float64)
-    normal, offset = _ground_plane(_backproject(first.depth, K, first.mask == 0), config.plane_distance)
+    normal, offset = _ground_plane(backproject(first.depth, K, first.mask == 0)[0], config.plane_distance)
     instances = []
     min_pixels = config.min_pixels * seq.width * seq.height / 512**2
     for label_id in (int(i) for i in np.unique(first.mask) if i > 0):
         select = first.mask == label_id
-        points = _backproject(first.depth, K, select)
+        points = backproject(first.depth, K, select)[0]
         if len(points) < max(min_pixels, 4):
             continue
         v, u = np.nonzero(select & (first.depth > 0))

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.progress import progress
+from ovow.recon.geometry import backproject, transform
 from ovow.scene import Camera, Mesh, invert_se3
 
 
@@ -125,12 +126,8 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 def observed_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
     """(N, 3) world points of the valid depth pixels inside ``mask`` (H, W) bool."""
-    v, u = np.nonzero(mask & (depth > 0))
-    z = depth[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    pc = np.stack([x, y, z], axis=1)
-    return pc @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+    points, _ = backproject(depth, K, mask)
+    return transform(points, camera_to_world)
 
 
 def _rodrigues(r):
