@@ -38,27 +38,26 @@ def render_frames(
     *,
     hulls: dict | None = None,
     collision: str = "fast",
-    scale: float = 1.0,
     segmentation: bool = False,
 ) -> list[np.ndarray]:
     """RGB images (H, W, 3) uint8 of the scene seen from its own camera at each of ``frames``.
 
-    ``scale`` resizes the output (and K) uniformly. With ``segmentation`` the images are
-    (H, W) int32 body ids instead (0 = world / ground).
+    Images have the input's size. With ``segmentation`` the images are (H, W) int32
+    instance ids instead: 1 + the instance's index, 0 for the ground and background.
     """
     from ovow._mujoco import import_mujoco, make_renderer
     from ovow.export.mjcf import body_names, load_mujoco
 
     mujoco = import_mujoco(render=True)
     model, data = load_mujoco(scene, hulls=hulls, collision=collision)
-    width = max(8, round(scene.camera.width * scale))
-    height = max(8, round(scene.camera.height * scale))
+    width, height = scene.camera.width, scene.camera.height
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
     cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "video")
     body_to_instance = np.zeros(model.nbody, np.int32)
-    for index, name in enumerate(body_names(scene).values()):
-        body_to_instance[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)] = index + 1
+    names = body_names(scene)  # ordered by label, not by instance
+    for index, label in enumerate(scene.labels):
+        body_to_instance[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, names[label])] = index + 1
     if cam_id < 0:
         raise OvowError("the MuJoCo model has no 'video' camera; re-export the scene with this ovow")
     images = []
@@ -66,9 +65,7 @@ def render_frames(
         if segmentation:
             renderer.enable_segmentation_rendering()
         for t in progress(frames, "rendering preview", total=len(frames)):
-            K = scene.camera.K[t].copy()
-            K[:2] *= scale
-            _set_intrinsics(model, cam_id, K, width, height)
+            _set_intrinsics(model, cam_id, scene.camera.K[t], width, height)
             mujoco.mj_resetDataKeyframe(model, data, int(t))
             mujoco.mj_forward(model, data)
             renderer.update_scene(data, camera=cam_id)

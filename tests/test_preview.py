@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -25,6 +26,10 @@ def scene_and_hulls():
 
 def test_objects_appear_where_the_camera_projects_them(scene_and_hulls):
     scene, hulls = scene_and_hulls
+    # labels out of alphabetical order: ids must follow the instances, not the names
+    renamed = [dataclasses.replace(inst, label=f"{name}_{i}") for i, (inst, name) in enumerate(zip(scene.instances, "zya"))]
+    scene = scene.with_instances(renamed)
+    hulls = {inst.label: hulls[old.label] for inst, old in zip(renamed, scene_and_hulls[0].instances)}
     (ids,) = render_frames(scene, [2], hulls=hulls, segmentation=True)
     for body, inst in enumerate(scene.instances, start=1):
         uv, _ = scene.camera.project(inst.world_vertices(2).mean(axis=0, keepdims=True), 2)
