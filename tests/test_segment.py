@@ -163,3 +163,52 @@ def test_shape_nouns():
     noun, desc = describe(np.tile(np.array([200, 30, 30], np.uint8), (10, 1)),
                           _visible(trimesh.creation.box([0.1, 0.08, 0.06])), up)
     assert noun == "red_box" and "cm" in desc
+
+
+def test_object_standing_on_a_wider_board_is_its_own_instance():
+    # seen from above, the board surrounds the can in the image: the can stands on it, it is not the board's floor
+    board = (_box([0.18, 0.14, 0.02]), _still(make_pose(t=[0.0, 0.0, 0.01])))
+    can = (Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)),
+           _still(make_pose(t=[0.0, 0.0, 0.07])))
+    seq, camera = _film([board, can], [[25, 25, 30], [230, 120, 170]])
+    tracks = segment(_without_masks(seq), camera)
+    truth = seq[0].mask
+    assert len(tracks) == 2, [t.label for t in tracks]
+    for i in (1, 2):  # at 128 px the can takes some of the board around its foot
+        assert max(_iou(tr.masks[0], truth == i) for tr in tracks) > 0.6
+
+
+def _tracker_with(pieces):
+    """A tracker holding ``pieces``: per track, {frame: (N, 3) points} and one CIELAB colour."""
+    from ovow.recon.segment import _Tracker
+
+    tr = _Tracker(SegmentConfig())
+    for frames, colour in pieces:
+        tr.frames.append({t: np.ones((2, 2), bool) for t in frames})
+        tr.centroids.append({t: p.mean(0) for t, p in frames.items()})
+        tr.samples.append(dict(frames))
+        tr.colours.append([np.asarray(colour, float)] * len(frames))
+    return tr
+
+
+def test_pieces_of_one_object_seen_apart_in_some_frames_are_joined():
+    rng = np.random.default_rng(0)
+    left = lambda t: rng.uniform([0, 0, 0], [0.05, 0.05, 0.05], (100, 3)) + [0.01 * t, 0, 0]  # noqa: E731
+    right = lambda t: rng.uniform([0.055, 0, 0], [0.1, 0.05, 0.05], (100, 3)) + [0.01 * t, 0, 0]  # noqa: E731
+    whole = {t: np.concatenate([left(t), right(t)]) for t in range(10)}
+    # frames 0-9 the whole object; in frames 4-6 an occluder splits it and its right part is a track of its own
+    first = {t: (left(t) if 4 <= t <= 6 else whole[t]) for t in range(10)}
+    split = {t: right(t) for t in (4, 5, 6)}
+    tr = _tracker_with([(first, [50, 20, 10]), (split, [52, 21, 9])])
+    assert len(tr.merged()) == 1
+    # the same piece in another colour is another object
+    tr = _tracker_with([(first, [50, 20, 10]), (split, [50, -40, 60])])
+    assert len(tr.merged()) == 2
+
+
+def test_neighbours_seen_apart_in_every_frame_stay_two():
+    rng = np.random.default_rng(1)
+    a = {t: rng.uniform([0, 0, 0], [0.05, 0.05, 0.05], (100, 3)) for t in range(10)}
+    b = {t: rng.uniform([0.055, 0, 0], [0.1, 0.05, 0.05], (100, 3)) for t in range(10)}
+    tr = _tracker_with([(a, [50, 20, 10]), (b, [50, 20, 10])])  # same colour, touching, both always seen
+    assert len(tr.merged()) == 2

@@ -411,8 +411,10 @@ def build_spec(
 
 def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, config: MjcfConfig) -> None:
     """One key per video frame; addresses come from a first compile of the spec."""
+    from ovow._mujoco import import_mujoco
     from ovow.export.flex import node_displacements
 
+    mujoco = import_mujoco()
     model = spec.compile()
     T = scene.n_frames
     qpos = np.tile(model.qpos0, (T, 1))
@@ -433,9 +435,13 @@ def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, con
             mquat[:, mid] = _quat_wxyz(inst.poses[:, :3, :3])
             disp = node_displacements(inst, flex_nodes[name], config.flex)
             vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if T > 1 else np.zeros_like(disp)
-            for idx in range(nx * ny * nz):
-                i, j, k = idx // (ny * nz), (idx // nz) % ny, idx % nz  # MuJoCo's node order: z fastest
-                jnt = model.body(f"{name}_{i}_{j}_{k}").jntadr[0]
+            fid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, name)
+            adr0 = model.flex_nodeadr[fid]
+            for idx in range(nx * ny * nz):  # MuJoCo's node order (z fastest), as node_grid lays them out
+                body = model.flex_nodebodyid[adr0 + idx]
+                if model.body_jntnum[body] == 0:
+                    continue  # a node MuJoCo pinned to the parent body: it follows the pose, no dofs of its own
+                jnt = model.body_jntadr[body]
                 adr, vadr = model.jnt_qposadr[jnt], model.jnt_dofadr[jnt]
                 qpos[:, adr : adr + 3] = disp[:, idx]
                 qvel[:, vadr : vadr + 3] = vel[:, idx]

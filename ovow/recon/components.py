@@ -115,7 +115,8 @@ def _jumps(depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
     return out
 
 
-def _lab(color: np.ndarray) -> np.ndarray:
+def lab_colour(color: np.ndarray) -> np.ndarray:
+    """(h, w, 3) float CIELAB (L in 0-100) of an RGB uint8 image."""
     cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
     return cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2LAB).astype(np.float32) * [100 / 255, 1, 1] - [
         0, 128, 128]
@@ -227,6 +228,8 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
                 continue
             delta = np.linalg.norm(means[i] - means[j])
             bend = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
+            if bend is None and delta >= cfg.colour_split_delta:
+                continue  # distinct colours that barely touch: nothing says they are one object
             if bend is not None and bend == np.inf and delta >= cfg.colour_edge_delta:
                 continue  # one surface in front of another of another colour (a mug before a can)
             # the more two colours differ, the less bend it takes to believe they are two objects
@@ -262,7 +265,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     small = sizes < min_pixels
     small[0] = True
     core[small[core]] = 0
-    lab = _lab(color)
+    lab = lab_colour(color)
     out = np.zeros(obj.shape, np.int32)
     n_out = 0
     boxes = ndimage.find_objects(core)
@@ -288,8 +291,11 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
             continue
         near = out[sl][ndimage.binary_dilation(piece, structure=ring) & ~piece]
         near = near[near > 0]
-        if len(near):
-            out[sl][piece] = np.bincount(near).argmax()
+        host = np.bincount(near).argmax() if len(near) else 0
+        # a foot has its object's colour; a low piece of another colour is a flat object (a board under a can)
+        if host and np.linalg.norm((np.median(lab[sl][piece], axis=0) - np.median(lab[out == host], axis=0))
+                                   * [0.5, 1.0, 1.0]) < cfg.colour_split_delta:
+            out[sl][piece] = host
         else:
             n_out += 1
             out[sl][piece] = n_out
@@ -419,7 +425,9 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
     for i in stats:
         if enclosed[i]:  # a part surrounded by others (a tray's floor inside its rim pieces) joins them all
             for j in adjacent[i]:
-                if root(j) != root(i) and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta:
+                # ... if no higher than them: what rises above its surroundings stands on them (a can on a board)
+                if (root(j) != root(i) and stats[i][1] <= stats[j][1] + cfg.nest_tol
+                        and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta):
                     parent[root(j)] = root(i)
     # a round object's lowest visible point can be well above its contact: relative to its top too
     reach = {i: max(cfg.touch_height, min(cfg.touch_fraction * stats[i][1], cfg.touch_max)) for i in stats}

@@ -35,8 +35,11 @@ import numpy as np
 from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
-from ovow.recon.components import frame_components, grid_points, to_world
+from ovow.recon.components import frame_components, grid_points, lab_colour, to_world
 from ovow.scene import Camera, Ground
+
+#: points per frame a track keeps for fragment merging
+FRAGMENT_SAMPLES = 150
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,9 @@ class SegmentConfig:
     max_gap: int = 10  #: frames an instance may go unseen and still be continued
     min_frames_share: float = 0.05  #: instances seen in fewer frames (share of the video) are dropped
     max_track_points: int = 800  #: points kept per track for matching
+    fragment_gap: float = 0.015  #: m: two tracks this close wherever both are seen may be pieces of one object
+    fragment_covisible: float = 0.7  #: ... if seen together in at most this share of the frames either is seen
+    fragment_steady: float = 0.02  #: m: ... and their centroids keep their offset within this (they move as one)
     seed: int = 0  #: RANSAC and subsampling
 
 
@@ -265,6 +271,8 @@ class _Tracker:
         self.last: list[int] = []
         self.frames: list[dict[int, np.ndarray]] = []  # t -> (h, w) bool mask
         self.centroids: list[dict[int, np.ndarray]] = []  # t -> (3,) world centroid
+        self.samples: list[dict[int, np.ndarray]] = []  # t -> (<= FRAGMENT_SAMPLES, 3) world points
+        self.colours: list[list[np.ndarray]] = []  # per frame seen: (3,) median CIELAB of the component
         self.rng = np.random.default_rng(cfg.seed)
 
     def _sub(self, pts: np.ndarray) -> np.ndarray:
@@ -272,7 +280,15 @@ class _Tracker:
             pts = pts[self.rng.choice(len(pts), self.cfg.max_track_points, replace=False)]
         return pts
 
-    def update(self, t: int, labels: np.ndarray, world: np.ndarray) -> None:
+    def _record(self, j: int, t: int, mask: np.ndarray, points: np.ndarray, lab: np.ndarray) -> None:
+        """Remember what fragment merging needs of track ``j``'s component at frame ``t``."""
+        pts = points[:: max(1, len(points) // FRAGMENT_SAMPLES)]
+        self.samples[j][t] = np.concatenate([self.samples[j][t], pts]) if t in self.samples[j] else pts
+        self.colours[j].append(np.median(lab[mask], axis=0))
+
+    def update(self, t: int, labels: np.ndarray, world: np.ndarray, lab: np.ndarray) -> None:
+        """Continue the tracks with frame ``t``'s components (``labels`` (h, w) ids, ``world`` (h, w, 3) m,
+        ``lab`` (h, w, 3) CIELAB colour)."""
         from scipy.optimize import linear_sum_assignment
         from scipy.spatial import cKDTree
 
@@ -316,6 +332,7 @@ class _Tracker:
                 self.points[j], self.last[j] = cp, t
                 self.frames[j][t] = mask
                 self.centroids[j][t] = cp.mean(0)
+                self._record(j, t, mask, cp, lab)
         for i, (lab_id, cp) in enumerate(zip(ids, comps)):
             if i in matched:
                 continue
@@ -326,12 +343,16 @@ class _Tracker:
                 self.frames[host][t] = self.frames[host].get(t, np.zeros_like(mask)) | mask
                 self.points[host] = self._sub(np.concatenate([self.points[host], cp])) if self.last[host] == t else cp
                 self.last[host] = t
+                self._record(host, t, mask, cp, lab)
                 continue
             self.points.append(cp)
             self.velocity.append(np.zeros(3))
             self.last.append(t)
             self.frames.append({t: mask})
             self.centroids.append({t: cp.mean(0)})
+            self.samples.append({})
+            self.colours.append([])
+            self._record(len(self.frames) - 1, t, mask, cp, lab)
 
     def merged(self) -> list[dict[int, np.ndarray]]:
         """Per-instance masks with broken tracks joined: one ends, another starts close by soon after."""
@@ -349,13 +370,62 @@ class _Tracker:
                     break
             else:
                 groups.append([j])
+        groups = self._join_fragments(groups)
         out = []
         for g in groups:
             frames: dict[int, np.ndarray] = {}
             for k in g:
-                frames.update(self.frames[k])
+                for t, m in self.frames[k].items():
+                    frames[t] = frames[t] | m if t in frames else m
             out.append(frames)
         return out
+
+    def _join_fragments(self, groups: list[list[int]]) -> list[list[int]]:
+        """Join groups that are pieces of one object: an occluder cuts it in two in some frames only.
+
+        Two pieces of one object have its colour, touch wherever both are seen, keep their
+        offset (they move as one) and are often seen as one component, so they are seen
+        *apart* in only some of their frames (``fragment_covisible``). Two objects side by
+        side are seen apart in every frame and stay two.
+        """
+        from scipy.spatial import cKDTree
+
+        cfg = self.cfg
+
+        def info(g):
+            samples: dict[int, list[np.ndarray]] = {}
+            for k in g:
+                for t, p in self.samples[k].items():
+                    samples.setdefault(t, []).append(p)
+            colour = np.median(np.concatenate([self.colours[k] for k in g]).reshape(-1, 3), axis=0)
+            return {t: np.concatenate(p) for t, p in samples.items()}, colour * np.array([0.5, 1.0, 1.0])
+
+        groups = [list(g) for g in groups]
+        infos = [info(g) for g in groups]
+        merged = True
+        while merged:
+            merged = False
+            for a in range(len(groups)):
+                for b in range(a + 1, len(groups)):
+                    (sa, ca), (sb, cb) = infos[a], infos[b]
+                    both = sorted(set(sa) & set(sb))
+                    either = len(set(sa) | set(sb))
+                    if not both or len(both) > cfg.fragment_covisible * either:
+                        continue
+                    if np.linalg.norm(ca - cb) >= cfg.colour_split_delta:
+                        continue
+                    gaps = [cKDTree(sa[t]).query(sb[t], k=1)[0].min() for t in both]
+                    offsets = np.array([sa[t].mean(0) - sb[t].mean(0) for t in both])
+                    if max(gaps) > cfg.fragment_gap or np.linalg.norm(offsets.std(axis=0)) > cfg.fragment_steady:
+                        continue
+                    groups[a] += groups.pop(b)
+                    infos[a] = info(groups[a])
+                    infos.pop(b)
+                    merged = True
+                    break
+                if merged:
+                    break
+        return groups
 
 
 def _upsample(mask: np.ndarray, stride: int, depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
@@ -435,8 +505,9 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     min_pixels = max(4, cfg.tau_area // (4 * s * s))
     for t in progress(range(T), "segmentation", total=T):
         cam, world, valid, frame = grid(t)
-        labels = frame_components(world, cam, frame.color[::s, ::s], valid, planes, support, min_pixels, cfg)
-        tracker.update(t, labels, world)
+        color = frame.color[::s, ::s]
+        labels = frame_components(world, cam, color, valid, planes, support, min_pixels, cfg)
+        tracker.update(t, labels, world, lab_colour(color))
     min_frames = max(1, int(np.ceil(cfg.min_frames_share * T)))
     kept, dropped = [], []
     for j, frames in enumerate(tracker.merged()):
