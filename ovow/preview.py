@@ -24,12 +24,10 @@ TILE_WIDTH = 320
 
 
 def _set_intrinsics(model, cam_id: int, K: np.ndarray, width: int, height: int) -> None:
-    """Give the MuJoCo camera the pinhole K (focal lengths and principal point, in pixels)."""
-    # MuJoCo's intrinsic camera: sensor size and focal/principal in the same length unit;
-    # using pixels as the unit makes them K's entries directly.
-    model.cam_sensorsize[cam_id] = [width, height]
-    model.cam_resolution[cam_id] = [width, height]
-    model.cam_intrinsic[cam_id] = [K[0, 0], K[1, 1], K[0, 2] + 0.5 - width / 2.0, height / 2.0 - (K[1, 2] + 0.5)]
+    """Give the MuJoCo camera frame t's pinhole K (the export holds the anchor frame's; a zoom changes it)."""
+    from ovow.export.mjcf import camera_intrinsic
+
+    model.cam_intrinsic[cam_id] = camera_intrinsic(K, width, height)
 
 
 def render_frames(

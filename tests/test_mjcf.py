@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 
@@ -251,3 +252,33 @@ def test_multi_hull_body_is_one_body_with_its_mass(tmp_path):
         mujoco.mj_step(model, data)
     assert data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
     assert abs(data.xpos[bid][2] - 0.025) < 0.005
+
+
+def test_exported_camera_has_the_input_intrinsics(tmp_path):
+    """The file alone (no ovow at load time) renders objects where the input K projects them."""
+    from ovow._mujoco import import_mujoco, make_renderer
+    from ovow.scene import Camera
+
+    base = toy_scene(2, "static", 3, seed=2, size=96)
+    K = base.camera.K.copy()
+    K[:, 0, 2] += 9.0  # off-centre principal point and unequal focal lengths: fovy alone cannot express them
+    K[:, 1, 2] -= 6.0
+    K[:, 0, 0] *= 1.1
+    cam = Camera(K, base.camera.world_to_camera, base.camera.width, base.camera.height)
+    scene = dataclasses.replace(base, camera=cam)
+    path = to_mjcf(scene, tmp_path / "cam", collision="hull", cache_dir=False)
+    mujoco = import_mujoco(render=True)
+    model = mujoco.MjModel.from_xml_path(str(path))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    mujoco.mj_forward(model, data)
+    with make_renderer(model, cam.height, cam.width) as renderer:
+        renderer.enable_segmentation_rendering()
+        renderer.update_scene(data, camera="video")
+        seg = renderer.render()
+    for inst in scene.instances:
+        uv, _ = cam.project(inst.world_vertices(0).mean(axis=0, keepdims=True), 0)
+        u, v = np.round(uv[0]).astype(int)
+        geom_ids = seg[max(v - 1, 0): v + 2, max(u - 1, 0): u + 2, 0]
+        bodies = {model.geom_bodyid[g] for g in geom_ids.ravel() if g >= 0}
+        assert model.body(inst.label).id in bodies, f"{inst.label} not rendered at ({u}, {v})"

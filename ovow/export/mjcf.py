@@ -368,8 +368,15 @@ def build_spec(
     # the video camera rides a mocap body that each keyframe moves
     cam_pos, cam_quat = _camera_poses(scene)
     cam_body = spec.worldbody.add_body(name=CAMERA_BODY, mocap=True, pos=cam_pos[frame].tolist(), quat=cam_quat[frame].tolist())
-    fy = float(scene.camera.K[frame, 1, 1])
-    cam_body.add_camera(name="video", fovy=float(np.degrees(2.0 * np.arctan(0.5 * scene.camera.height / fy))))
+    width, height = scene.camera.width, scene.camera.height
+    intrinsic = camera_intrinsic(scene.camera.K[frame], width, height)
+    cam_body.add_camera(
+        name="video",
+        sensor_size=[width, height],
+        resolution=[width, height],
+        focal_pixel=intrinsic[:2],
+        principal_pixel=intrinsic[2:],
+    )
 
     report: dict = {"names": dict(sorted(names.items())), "frame": frame, "mass": {}, "deformables": {}, "warnings": []}
     deformation: dict[str, np.ndarray] = {}
@@ -407,6 +414,17 @@ def build_spec(
     report["collision"] = collision_report({label: hulls[label] for label in scene.labels})
     report["deformation"] = deformation
     return spec, report
+
+
+def camera_intrinsic(K: np.ndarray, width: int, height: int) -> list[float]:
+    """MuJoCo's ``intrinsic`` (fx, fy, principal offsets) of the pinhole ``K`` (3, 3), pixels.
+
+    MuJoCo's intrinsic camera takes sensor size and focal/principal in one length unit;
+    with the sensor size in pixels they are K's entries. MuJoCo's principal offset is the
+    image centre's offset from the principal point (both axes; checked by rendering in
+    tests/test_mjcf.py); OpenCV's principal point counts from the first pixel's centre.
+    """
+    return [float(K[0, 0]), float(K[1, 1]), float(width / 2.0 - (K[0, 2] + 0.5)), float(height / 2.0 - (K[1, 2] + 0.5))]
 
 
 def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, config: MjcfConfig) -> None:
