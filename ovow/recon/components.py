@@ -282,6 +282,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         take = rest & agree & (dist <= 2 * k + 1)
         out[take] = out[ri, ci][take]
     # low pieces left over: the foot of the component they border most, else (a flat object) their own
+    on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
     low, n_low = ndimage.label(obj & ~cut & (out == 0))
     ring = np.ones((2 * k + 3,) * 2, bool)
     for i, box in enumerate(ndimage.find_objects(low), 1):
@@ -292,16 +293,16 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         near = out[sl][ndimage.binary_dilation(piece, structure=ring) & ~piece]
         near = near[near > 0]
         host = np.bincount(near).argmax() if len(near) else 0
-        # a foot has its object's colour; a low piece of another colour is a flat object (a board under a can)
+        # a foot has its object's colour; a low piece of another colour is a flat object (a board under a
+        # can), unless it lies on the support: the table seen through a hole (a torus, a handle)
         if host and np.linalg.norm((np.median(lab[sl][piece], axis=0) - np.median(lab[out == host], axis=0))
                                    * [0.5, 1.0, 1.0]) < cfg.colour_split_delta:
             out[sl][piece] = host
-        else:
+        elif on_support[sl][piece].mean() < 0.5:
             n_out += 1
             out[sl][piece] = n_out
     if not out.any():
         return out
-    on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
     labels = _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
     return _fill_floors(labels, valid & (height < cfg.core_height), cfg, ndimage)
 

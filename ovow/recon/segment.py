@@ -81,6 +81,7 @@ class SegmentConfig:
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
     match_distance: float = 0.05  #: m, centroid distance that still continues a track without overlap
     max_gap: int = 10  #: frames an instance may go unseen and still be continued
+    handover: int = 2  #: frames a broken track and its continuation may overlap (seen in pieces meanwhile)
     min_frames_share: float = 0.05  #: instances seen in fewer frames (share of the video) are dropped
     max_track_points: int = 800  #: points kept per track for matching
     fragment_gap: float = 0.015  #: m: two tracks this close wherever both are seen may be pieces of one object
@@ -354,18 +355,45 @@ class _Tracker:
             self.colours.append([])
             self._record(len(self.frames) - 1, t, mask, cp, lab)
 
+    def _continues(self, g: list[int], j: int) -> bool:
+        """Does track ``j`` continue group ``g``, which ended as (or just before) ``j`` began?
+
+        Its centroid is close to the group's last one, or (a large object whose visible part
+        changed, e.g. a moving tray seen from a moving camera) its first points touch the
+        group's last points and it has the group's colour.
+        """
+        from scipy.spatial import cKDTree
+
+        cfg = self.cfg
+        start = min(self.frames[j])
+        first, end = min(t for k in g for t in self.frames[k]), max(t for k in g for t in self.frames[k])
+        if start > end:
+            if start - end > cfg.max_gap:
+                return False
+            last = next(self.centroids[k][end] for k in g if end in self.centroids[k])
+            if np.linalg.norm(self.centroids[j][start] - last) < 2 * cfg.match_distance:
+                return True
+            ref = end
+        elif end - start <= cfg.handover and first < start and max(self.frames[j]) > end:
+            ref = start  # a hand-over: the group ends just after ``j`` begins; compare where both are seen
+        else:
+            return False
+        colour_g = np.median(np.concatenate([self.colours[k] for k in g]).reshape(-1, 3), axis=0)
+        colour_j = np.median(np.asarray(self.colours[j]), axis=0)
+        if np.linalg.norm((colour_g - colour_j) * [0.5, 1.0, 1.0]) >= cfg.colour_split_delta:
+            return False
+        before = [self.samples[k][ref] for k in g if ref in self.samples[k]]
+        if not before:
+            return False  # the group is not seen in the hand-over frame
+        return bool(cKDTree(np.concatenate(before)).query(self.samples[j][start], k=1)[0].min() < 2 * cfg.fragment_gap)
+
     def merged(self) -> list[dict[int, np.ndarray]]:
         """Per-instance masks with broken tracks joined: one ends, another starts close by soon after."""
         order = sorted(range(len(self.frames)), key=lambda j: min(self.frames[j]))
         groups: list[list[int]] = []
         for j in order:
-            start = min(self.frames[j])
             for g in groups:
-                end = max(t for k in g for t in self.frames[k])
-                if not 0 < start - end <= self.cfg.max_gap:
-                    continue
-                last = next(self.centroids[k][end] for k in g if end in self.centroids[k])
-                if start in self.centroids[j] and np.linalg.norm(self.centroids[j][start] - last) < 2 * self.cfg.match_distance:
+                if self._continues(g, j):
                     g.append(j)
                     break
             else:
