@@ -6,7 +6,7 @@ alone (segmentation and camera errors are the pipeline benchmark's business).
     python benchmarks/bench_mesh.py [--size 512] [--frames 108] [--seeds 0 1 2] [--repeat 3] [--out DIR]
 
 Prints, per object: median seconds over ``--repeat`` runs, volumetric IoU, symmetric mean
-surface distance (mm) and F-score at 1 cm, at the anchor frame; then means over objects.
+surface distance (mm) and F-score at 1 cm, at the anchor frame; then means over objects and per shape.
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def main() -> None:
     args = parse_args(__doc__, [0, 1, 2, 3, 4, 5])
     from ovow.recon.mesh import reconstruct_mesh
 
-    rows = []
+    rows, shapes = [], {}
     for seed, seq, gt, inst, masks, anchor in objects(args, "ovow_bench_mesh_"):
         times = []
         for _ in range(args.repeat):
@@ -109,6 +109,7 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
         iou, dist, f = compare(mesh, pose, inst.mesh, inst.poses[anchor])
         rows.append((statistics.median(times), iou, dist, f, mesh.watertight))
+        shapes.setdefault(inst.label.rsplit("_", 1)[0], []).append(iou)
         print(f"seed {seed} {RECIPES[seed % len(RECIPES)]['layout']:9s} {inst.label:12s} "
               f"{rows[-1][0]:6.2f} s  IoU {iou:.3f}  dist {dist * 1000:5.2f} mm  F@1cm {f:.3f}  "
               f"V {len(mesh.vertices)}  watertight {mesh.watertight}", flush=True)
@@ -116,6 +117,7 @@ def main() -> None:
     print(f"\n{len(rows)} objects ({args.size} px, {args.frames} frames): median {np.median(t):.2f} s/object, "
           f"total {t.sum():.1f} s; mean IoU {iou.mean():.3f}, mean dist {dist.mean() * 1000:.2f} mm, "
           f"mean F@1cm {f.mean():.3f}, watertight {wt.mean() * 100:.0f} %")
+    print("mean IoU per shape: " + ", ".join(f"{k} {np.mean(v):.3f} ({len(v)})" for k, v in sorted(shapes.items())))
 
 
 if __name__ == "__main__":

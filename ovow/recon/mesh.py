@@ -12,12 +12,13 @@ weights we build the solid from the depth itself, on one voxel grid in the objec
    carved. Candidates are the voxels inside the anchor's (dilated) mask frustum and above the
    support plane, so what stays is the visible surface plus everything hidden behind it down
    to the support (objects rest on something).
-3. **Completion of the hidden side.** A single view leaves a "shadow" wedge behind the object.
-   Objects resting on a support are, as a rule, symmetric under a half turn about a vertical
-   axis (boxes, cylinders, bowls, bottles, balls), so the hidden side is the reflection of the
-   seen side: keep ``H ∩ rot180(H)`` (``H`` = not carved), plus the band just behind the
-   observed surface so that asymmetric parts that were seen (a mug handle) survive. The axis
-   is the one that keeps the reflected observed surface inside ``H`` with the least volume.
+3. **Completion of the hidden side** (:mod:`ovow.recon.completion`). A single view leaves a
+   "shadow" wedge behind the object and hides cavities behind its own walls. Objects resting on
+   a support are, as a rule, symmetric under a half turn about a vertical axis, so the hidden
+   side is the rotated seen side: ``H ∩ rot180(H)`` (``H`` = not carved). Where the observed
+   surface also fits a surface of revolution about that axis, whole rings are kept or emptied,
+   and a cavity seen through an opening is continued down behind the near wall. The band just
+   behind the observed surface is always kept, so asymmetric parts that were seen survive.
 4. **Surface.** The occupancy's signed distance, replaced by the fused TSDF where the surface
    was observed, goes through marching cubes (VTK flying edges); then the largest component,
    Taubin smoothing (no shrinking), quadric decimation to ``max_vertices``, and a manifold
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
+from ovow.recon.completion import complete
 from ovow.recon.geometry import backproject, project, transform
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
@@ -51,10 +53,25 @@ class MeshConfig:
     max_views: int = 12  #: frames fused and carved besides the anchor (evenly spread)
     trunc_voxels: float = 3.0  #: TSDF truncation distance, in voxels
     carve_margin_voxels: float = 1.5  #: a voxel is free when at least this far in front of the measured depth
+    #: space hidden by another object is ours only up to this far above our highest seen point
+    occluded_headroom_voxels: float = 1.0
     mask_dilation_px: int = 2  #: the anchor mask frustum is grown by this many pixels (mask edge error)
     consistency_tol: float = 0.01  #: a view sees "through" the anchor surface when deeper by this (m)
     max_see_through: float = 0.05  #: views seeing through more of the anchor surface than this fraction are not used
     symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
+    #: half-turn axes within this fraction of the fewest violations compete on volume (0: ties only;
+    #: 0.02 let the axis drift towards the camera, cutting 1-2 voxels off the hidden side)
+    symmetry_slack: float = 0.0
+    #: the completion always keeps what lies this far behind the seen surface (seen asymmetric parts)
+    band_voxels: float = 2.0
+    #: complete surfaces of revolution ring by ring, and continue their seen cavities down
+    revolution_completion: bool = True
+    #: revolution is used when the rotated observed surface leaves H at most this often (measured:
+    #: revolved shapes 0-3 %; boxes, books, trays, brackets, dumbbells 27-88 %)
+    revolution_max_violation: float = 0.1
+    #: a ring about the axis is emptied when more than this fraction of it was seen free (not one stray voxel)
+    revolution_free_fraction: float = 0.1
+    cavity_floor: float = 0.006  #: a continued cavity stops this high above the support (a cup's hidden floor)
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
     support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
@@ -106,9 +123,11 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
     grid = _Grid.around(anchor_pts, up, plane_d, config)
-    occ, field, observed = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, config)
+    top = float(np.max(anchor_pts @ up))  # highest seen point, along up
+    occ, field, observed, foreign = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d,
+                                                    top, config)
     if config.symmetric_completion:
-        occ = _complete_by_symmetry(grid, occ, observed, anchor_pts, up)
+        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config)
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
     colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
@@ -273,11 +292,13 @@ class _Grid:
         return flat, inside
 
 
-def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, config: MeshConfig):
+def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, top: float,
+                    config: MeshConfig):
     """Occupancy (not carved, in the anchor mask frustum, above the support), TSDF and observed flags.
 
     Returns flat arrays over the grid: ``occ (N,) bool``, ``tsdf (N,) float32`` (in units of the
-    truncation, negative behind the surface) and ``observed (N,) bool`` (TSDF has weight).
+    truncation, negative behind the surface), ``observed (N,) bool`` (TSDF has weight) and
+    ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view).
     """
     cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
     n = int(np.prod(grid.shape))
@@ -299,8 +320,15 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     r, c = rows[inside], cols[inside]
     d0 = seq[anchor].depth[r, c]
     margin = config.carve_margin_voxels * grid.voxel
-    hidden = (outline[r, c] > 0) & (d0 > 0) & (d0 < z[inside] - margin)
-    inside[inside] = frustum[r, c] | hidden
+    behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
+    admitted = frustum[r, c] | ((outline[r, c] > 0) & behind)
+    # outside our own mask (hidden by another object, or in the dilation ring next to one) only up to
+    # our highest seen point: what hides the space above is resting on us (a mug on a book)
+    by_other = admitted & (mask0[r, c] == 0)
+    over = by_other & (pts[inside] @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
+    admitted &= ~over
+    inside[inside] = admitted
+    by_other = by_other[admitted]
     cand, pts = cand[inside], pts[inside]
 
     trunc = config.trunc_voxels * grid.voxel
@@ -338,68 +366,9 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
             f"every voxel of the object seen at frame {anchor} was carved as free space: its depth disagrees "
             "with the other views (a moving object needs poses_world)"
         )
-    return occ, tsdf, observed
-
-
-# --------------------------------------------------------------------------- completion
-
-
-def _half_turn(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Rotate points by 180 degrees about the line through ``axis_point`` along ``up``."""
-    rel = points - axis_point
-    along = (rel @ up)[:, None] * up
-    return axis_point + 2 * along - rel
-
-
-def _complete_by_symmetry(grid: _Grid, occ: np.ndarray, observed: np.ndarray, surface_pts: np.ndarray,
-                          up: np.ndarray) -> np.ndarray:
-    """``H ∩ rot180(H)`` plus the observed band, about the best vertical axis (see module docstring).
-
-    The axis must map the observed surface into ``H`` (few "violations"); among the axes that do,
-    the one leaving the least volume wins: a wrong axis either maps seen surface into carved
-    space, or leaves more of the shadow wedge.
-    """
-    from scipy import ndimage
-
-    occ3 = occ.reshape(grid.shape)
-    # tolerate one voxel of discretisation when testing reflected surface points
-    tolerant = ndimage.binary_dilation(occ3, iterations=1).ravel()
-    h_idx = np.flatnonzero(occ)
-    h_pts = grid.centers(h_idx)
-    rng = np.random.default_rng(0)
-    probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
-    probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
-
-    def scores(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Violation and kept fractions (C,) for candidate axis points (C, 3), in one batch."""
-        out = []
-        for probe, table in ((probe_s, tolerant), (probe_h, occ)):
-            rel = probe[None] - axes[:, None]  # (C, P, 3)
-            turned = axes[:, None] + 2 * (rel @ up)[..., None] * up - rel
-            flat, inside = grid.lookup(turned.reshape(-1, 3))
-            out.append((inside & table[flat]).reshape(len(axes), -1).mean(axis=1))
-        return 1.0 - out[0], out[1]
-
-    # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
-    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(up, a)
-    span = 0.5 * float(np.ptp(h_pts @ np.stack([a, b], axis=1), axis=0).max())
-    best = probe_s.mean(axis=0)
-    floor = None
-    for step, count in ((max(span / 5, grid.voxel), 5), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
-        offsets = step * np.arange(-count, count + 1)
-        da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
-        axes = best + da[:, None] * a + db[:, None] * b
-        violation, kept = scores(axes)
-        floor = violation.min() if floor is None else min(floor, violation.min())
-        admissible = violation <= floor + 0.02
-        best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
-    flat, inside = grid.lookup(_half_turn(h_pts, best, up))
-    mirrored = np.zeros_like(occ)
-    mirrored[h_idx[inside & occ[flat]]] = True
-    band = ndimage.binary_dilation(observed.reshape(grid.shape), iterations=1).ravel()
-    return occ & (mirrored | band)
+    foreign = np.zeros(n, bool)
+    foreign[cand[by_other & ~carved]] = True
+    return occ, tsdf, observed, foreign
 
 
 # --------------------------------------------------------------------------- surface

@@ -1,0 +1,165 @@
+"""Completion of the hidden side of an object's voxel occupancy (step 3 of :mod:`ovow.recon.mesh`).
+
+The mesh stage hands over ``H``: the voxels no view saw as free space, inside the object's
+anchor frustum and above its support. A view from one side leaves ``H`` holding a "shadow"
+wedge behind the object and any cavity the object's own walls hide. Two priors about
+objects resting on a support remove them, each only where the seen surface agrees with it:
+
+1. **Half turn** (every object). Most objects are symmetric under a half turn about a vertical
+   axis (boxes, cylinders, bowls, bottles, balls), so the hidden side is the rotated seen side:
+   keep ``H ∩ rot180(H)``. The axis is the one that maps the observed surface into ``H`` with the
+   fewest "violations" (reflected surface landing in seen free space), the least volume among
+   equally good axes: a wrong axis either maps seen surface into free space or keeps more wedge.
+2. **Revolution** (when the surface fits it). Cans, cups, vases, tubes and cones are surfaces of
+   revolution: rotating the observed surface by any angle about the axis keeps it in ``H``. When
+   it does (``revolution_max_violation``), a voxel stays only when its ring about the axis is in
+   ``H``: free space seen on part of a ring (``revolution_free_fraction``: the inside of a cup's
+   far wall) empties the whole ring.
+   In the ``(radius, height)`` profile, free space seen inside a wall (a cavity opening: the
+   profile has seen wall further out at that height) is continued downwards through the part
+   no view could see -- the cup's interior hidden behind its near wall -- down to the first
+   seen surface or to a floor ``cavity_floor`` above the support. The continuation never
+   crosses voxels hidden by another object (a box standing on a can hides the can's top), so
+   occlusion by neighbours never hollows a solid.
+
+Both keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
+were seen (a mug handle) survive.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+log = logging.getLogger("ovow.recon")
+
+#: rotations (degrees) at which the observed surface is tested for revolution symmetry
+_REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+
+
+def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
+             surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config) -> np.ndarray:
+    """Completed occupancy (N,) bool over the grid (see module docstring).
+
+    Parameters
+    ----------
+    grid : the mesh stage's voxel grid (``shape``, ``voxel``, ``centers``, ``lookup``)
+    occ : (N,) bool, ``H``: not seen free, in the frustum, above the support
+    tsdf : (N,) float32, fused TSDF in truncation units (negative behind the seen surface)
+    observed : (N,) bool, the TSDF has weight
+    foreign : (N,) bool, voxels in ``H`` only because another object hides them in the anchor view
+    surface_pts : (P, 3) observed surface points of the anchor, fusion frame
+    up : (3,) unit normal of the support, fusion frame
+    support_d : support plane offset (``up . x + d = 0``), None when no support is known
+    config : :class:`~ovow.recon.mesh.MeshConfig`
+    """
+    from scipy import ndimage
+
+    # tolerate one voxel of discretisation when testing moved surface points
+    tolerant = ndimage.binary_dilation(occ.reshape(grid.shape), iterations=1).ravel()
+    rng = np.random.default_rng(0)
+    h_pts = grid.centers(np.flatnonzero(occ))
+    probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
+    probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
+    axis = _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, config.symmetry_slack)
+    keep = _half_turn_kept(grid, occ, axis, up)
+    # a vertical axis is only known with a support; without one "up" is a camera guess
+    if config.revolution_completion and support_d is not None:
+        violation = max(_violation(grid, tolerant, _rotate(probe_s, axis, up, np.radians(a)))
+                        for a in _REVOLUTION_TEST_ANGLES)
+        log.debug("revolution test: %.1f %% of the rotated surface leaves H", 100 * violation)
+        if violation <= config.revolution_max_violation:
+            keep &= _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config)
+    # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
+    behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
+    band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
+    return occ & (keep | band)
+
+
+def _rotate(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate points (P, 3) by ``angle`` radians about the line through ``axis_point`` along ``up``."""
+    rel = points - axis_point
+    along = (rel @ up)[:, None] * up
+    ortho = rel - along
+    return axis_point + along + np.cos(angle) * ortho + np.sin(angle) * np.cross(up, ortho)
+
+
+def _violation(grid, table: np.ndarray, points: np.ndarray) -> float:
+    """Fraction of ``points`` that land outside ``table`` (outside the grid counts as outside)."""
+    flat, inside = grid.lookup(points)
+    return 1.0 - float((inside & table[flat]).mean())
+
+
+def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> np.ndarray:
+    """A point of the best vertical half-turn axis: fewest violations of the surface probe ``probe_s``,
+    then least kept volume of the ``H`` probe ``probe_h``."""
+
+    def scores(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Violation and kept fractions (C,) for candidate axis points (C, 3), in one batch."""
+        out = []
+        for probe, table in ((probe_s, tolerant), (probe_h, occ)):
+            rel = probe[None] - axes[:, None]  # (C, P, 3)
+            turned = axes[:, None] + 2 * (rel @ up)[..., None] * up - rel
+            flat, inside = grid.lookup(turned.reshape(-1, 3))
+            out.append((inside & table[flat]).reshape(len(axes), -1).mean(axis=1))
+        return 1.0 - out[0], out[1]
+
+    # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    span = 0.5 * float(np.ptp(probe_h @ np.stack([a, b], axis=1), axis=0).max())
+    best = probe_s.mean(axis=0)
+    floor = None
+    for step, count in ((max(span / 5, grid.voxel), 5), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
+        offsets = step * np.arange(-count, count + 1)
+        da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
+        axes = best + da[:, None] * a + db[:, None] * b
+        violation, kept = scores(axes)
+        floor = violation.min() if floor is None else min(floor, violation.min())
+        admissible = violation <= floor + slack
+        best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
+    return best
+
+
+def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(N,) bool: voxels of ``H`` whose half-turn image is in ``H``."""
+    h_idx = np.flatnonzero(occ)
+    flat, inside = grid.lookup(_rotate(grid.centers(h_idx), axis, up, np.pi))
+    kept = np.zeros_like(occ)
+    kept[h_idx[inside & occ[flat]]] = True
+    return kept
+
+
+def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config) -> np.ndarray:
+    """(N,) bool: voxels whose ring about the axis is in ``H``, less the continued cavities."""
+    # height along the axis and distance from it, per voxel, from the grid's three 1-D coordinates
+    x, y, z = (grid.origin[k] - axis[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
+    x, y, z = x[:, None, None], y[None, :, None], z[None, None, :]
+    h = (x * up[0] + y * up[1] + z * up[2]).ravel()
+    rho = np.sqrt(np.maximum((x * x + y * y + z * z).ravel() - h * h, 0.0))
+    ri = (rho / grid.voxel).astype(np.int64)
+    hi = np.rint((h - h.min()) / grid.voxel).astype(np.int64)
+    nr, nh = int(ri.max()) + 1, int(hi.max()) + 1
+    cell = ri * nh + hi
+
+    def per_cell(weights) -> np.ndarray:
+        return np.bincount(cell, weights=weights, minlength=nr * nh).reshape(nr, nh)
+
+    count = per_cell(None)
+    # a ring is free when enough of it was seen free (outside the tolerant H): not one stray voxel
+    free = count - per_cell(tolerant) > np.maximum(config.revolution_free_fraction * count, 0.5)
+    wall = per_cell(observed & (tsdf <= 0.0)) > 0  # seen surface, or just behind it
+    blocked = wall | (per_cell(foreign) > 0)
+    height = h.min() + np.arange(nh) * grid.voxel + (axis @ up + support_d)  # above the support
+    floor = height <= config.cavity_floor
+    # a cavity opening: free at a height where seen wall lies further out
+    outer_wall = np.flip(np.logical_or.accumulate(np.flip(wall, axis=0), axis=0), axis=0)
+    enclosed = np.zeros_like(wall)
+    enclosed[:-1] = outer_wall[1:]
+    cavity = free & enclosed
+    for k in range(nh - 2, -1, -1):  # downwards, one layer at a time
+        cavity[:, k] |= cavity[:, k + 1] & ~blocked[:, k] & ~floor[k]
+    empty = (free | cavity)[ri, hi]
+    return occ & ~empty

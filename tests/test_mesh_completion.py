@@ -1,0 +1,132 @@
+"""Completion of the hidden side (ovow.recon.completion): revolution, cavities, occlusion by what rests on top."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ovow.recon.geometry import render_rgbd, transform
+from ovow.recon.mesh import MeshConfig, reconstruct_mesh
+from ovow.scene import Camera, Ground, Mesh
+from ovow.synth.toy import look_at
+
+#: one oblique view from 35 degrees of elevation, as the benchmark scenes' cameras
+_K = np.array([[260.0, 0, 99.5], [0, 260.0, 99.5], [0, 0, 1]])
+
+
+def _camera(target=(0.0, 0.0, 0.04), distance=0.45, elevation=35.0, azimuth=20.0) -> Camera:
+    el, az = np.radians(elevation), np.radians(azimuth)
+    eye = np.asarray(target) + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return Camera(_K[None], look_at(eye, target)[None], 200, 200)
+
+
+def _solid(m) -> Mesh:
+    mesh = m.to_mesh()
+    return Mesh(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts))
+
+
+def _slab() -> Mesh:
+    import manifold3d
+
+    return _solid(manifold3d.Manifold.cube([3.0, 3.0, 0.02], True).translate([0, 0, -0.01]))
+
+
+def _tube(radius=0.04, height=0.09, wall=0.005, floor=0.0) -> Mesh:
+    """An upright cylinder with a cavity from the top down to ``floor`` (0: a through hole), base at z = 0."""
+    import manifold3d
+
+    outer = manifold3d.Manifold.cylinder(height, radius, circular_segments=64)
+    hole = manifold3d.Manifold.cylinder(height, radius - wall, circular_segments=64).translate([0, 0, floor])
+    return _solid(outer - hole)
+
+
+def _box(size) -> Mesh:
+    import manifold3d
+
+    return _solid(manifold3d.Manifold.cube(size, True).translate([0, 0, size[2] / 2]))
+
+
+def _view(meshes, camera):
+    """Ray-cast RGB-D of meshes (placed at identity) on a table slab, and the masks of mesh k."""
+    poses = np.repeat(np.eye(4)[None, None], len(meshes) + 1, axis=0)
+    seq = render_rgbd([*meshes, _slab()], poses, camera)
+    return seq, lambda k: np.stack([f.mask == k + 1 for f in seq])
+
+
+def _iou(mesh: Mesh, pose, truth: Mesh) -> float:
+    import manifold3d
+
+    def solid(m, p):
+        return manifold3d.Manifold(manifold3d.Mesh(transform(m.vertices, p).astype(np.float32),
+                                                   m.faces.astype(np.uint32)))
+
+    a, b = solid(mesh, pose), solid(truth, np.eye(4))
+    return (a ^ b).volume() / (a + b).volume()
+
+
+@pytest.fixture(scope="module")
+def tube_view():
+    tube = _tube()
+    seq, masks = _view([tube], _camera())
+    return tube, seq, masks(0)
+
+
+def test_tube_cavity_is_continued_behind_its_near_wall(tube_view):
+    """The lower cavity no view sees (behind the near wall) is emptied: the tube is not filled solid."""
+    tube, seq, masks = tube_view
+    camera = _camera()
+    mesh, pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground())
+    plain, plain_pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground(),
+                                         config=MeshConfig(revolution_completion=False))
+    assert mesh.watertight
+    iou, iou_plain = _iou(mesh, pose, tube), _iou(plain, plain_pose, tube)
+    assert iou > 0.42 and iou > iou_plain + 0.15, (iou, iou_plain)
+    # the cavity stops above the support: a hidden floor ``cavity_floor`` thick is kept
+    import trimesh
+
+    tm = trimesh.Trimesh(transform(mesh.vertices, pose), mesh.faces)
+    assert tm.contains([[0.0, 0.0, 0.5 * MeshConfig().cavity_floor]])[0]
+    assert not tm.contains([[0.0, 0.0, 0.03]])[0]
+
+
+def test_cup_floor_is_kept():
+    cup = _tube(radius=0.04, height=0.09, wall=0.005, floor=0.008)
+    camera = _camera()
+    seq, masks = _view([cup], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    assert mesh.watertight
+    assert _iou(mesh, pose, cup) > 0.5
+
+
+def test_box_is_not_taken_for_a_surface_of_revolution():
+    """The fit test rejects a box: with or without the revolution prior the mesh is the same."""
+    box = _box([0.1, 0.06, 0.05])
+    camera = _camera(target=(0.0, 0.0, 0.025), azimuth=35.0)
+    seq, masks = _view([box], camera)
+    with_rev, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    without, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                  config=MeshConfig(revolution_completion=False))
+    assert np.array_equal(with_rev.faces, without.faces)
+    assert np.allclose(with_rev.vertices, without.vertices)
+    # the half-turn axis is the one with the fewest violations, not one drifted towards the camera
+    drifted, drifted_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                             config=MeshConfig(symmetry_slack=0.02))
+    iou, iou_drifted = _iou(with_rev, pose, box), _iou(drifted, drifted_pose, box)
+    assert iou > 0.92 and iou > iou_drifted + 0.01, (iou, iou_drifted)
+
+
+def test_what_rests_on_top_is_not_filled_into_the_support():
+    """A box standing on a book hides space above the book: that space is not the book's."""
+    book = _box([0.22, 0.16, 0.03])
+    top = _box([0.08, 0.06, 0.08])
+    top = Mesh(top.vertices + [0.0, 0.0, 0.03], top.faces)
+    camera = _camera(target=(0.0, 0.0, 0.03), distance=0.6, azimuth=10.0)
+    seq, masks = _view([book, top], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    assert mesh.watertight
+    assert transform(mesh.vertices, pose)[:, 2].max() < 0.03 + 0.008
+    assert _iou(mesh, pose, book) > 0.8
+    # with unlimited headroom the space behind the box is filled above the book
+    tall, tall_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                       config=MeshConfig(occluded_headroom_voxels=1e6))
+    assert transform(tall.vertices, tall_pose)[:, 2].max() > 0.05
