@@ -1,9 +1,13 @@
-"""Shared volume of two static reconstructions goes to the lower object (stacking)."""
+"""Shared volume of two reconstructions: to the lower object when stacked, split when side by side."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from ovow.recon.overlap import resolve_overlaps
 from ovow.scene import Ground, Instance, Mesh, make_pose
@@ -28,9 +32,55 @@ def test_the_upper_object_is_cut_to_rest_on_the_lower():
     assert cut.mesh.watertight and cut.mesh.volume > 0 and cut.mesh.vertex_colors is not None
 
 
-def test_apart_touching_or_moving_objects_are_left_alone():
+def test_a_raised_upper_object_is_cut_even_when_the_overlap_is_thin_across():
+    # a can standing on a book's edge (filled down to a plane above the floor) sinks 1 cm into it
+    # over a 4.5 cm-wide strip: thinner across than along gravity, but the raised bottom says stacked
+    lower = _box("book_0", (0.2, 0.2, 0.04), (0, 0, 0.02))
+    upper = _box("can_1", (0.06, 0.06, 0.14), (0.085, 0.0, 0.10))
+    out, notes = resolve_overlaps([lower, upper], Ground())
+    assert out[0] is lower and len(notes) == 1 and "can_1 cut by book_0" in notes[0]
+    w = out[1].world_vertices(0)
+    np.testing.assert_allclose(w[w[:, 0] < 0.1 - 1e-6, 2].min(), 0.04, atol=1e-6)  # on the book's top
+    assert out[1].mesh.watertight
+
+
+def test_side_by_side_objects_each_give_up_half():
+    a = _box("box_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
+    b = _box("box_1", (0.1, 0.1, 0.08), (0.08, 0.01, 0.04), motion="rigid")  # 2 cm into box_0, a mover
+    out, notes = resolve_overlaps([a, b], Ground())
+    assert len(notes) == 1 and "split" in notes[0]
+    # the shared block is 2 x 9 x 8 cm and each keeps its own half; box_0 also loses the 2 cm lip
+    # above box_1 beyond the plane, which would otherwise rest on box_1
+    assert out[0].mesh.volume == pytest.approx(a.mesh.volume - 0.01 * 0.09 * 0.10, rel=1e-5)
+    assert out[1].mesh.volume == pytest.approx(b.mesh.volume - 0.01 * 0.09 * 0.08, rel=1e-5)
+    wa, wb = out[0].world_vertices(0), out[1].world_vertices(0)
+    assert wa[:, 2].max() == pytest.approx(0.10) and wb[:, 0].max() == pytest.approx(0.13)
+    assert (wa[wa[:, 0] > 0.04 + 1e-6, 1] <= -0.04 + 1e-6).all()  # beyond the plane only where box_1 is not
+    # nothing is shared any more: box_1's vertices facing box_0 lie on the plane x = 4 cm or outside box_0
+    inside = (np.abs(wb[:, 1]) < 0.05 - 1e-6) & (wb[:, 2] < 0.1 - 1e-6) & (wb[:, 2] > 1e-6)
+    assert (wb[inside, 0] >= 0.04 - 1e-6).all()
+    for inst in out:
+        assert inst.mesh.watertight and inst.mesh.vertex_colors is not None
+    np.testing.assert_allclose(out[1].poses, b.poses)  # the mover keeps its motion
+
+
+def test_the_split_is_the_same_in_any_world_frame():
+    a = _box("box_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
+    b = _box("box_1", (0.1, 0.1, 0.1), (0.085, 0.0, 0.05))
+    T = make_pose(R=Rotation.from_euler("xyz", [30, -20, 75], degrees=True).as_matrix(), t=[0.3, -1.0, 2.0])
+    moved = [dataclasses.replace(i, poses=T @ i.poses) for i in (a, b)]
+    ground = Ground(T[:3, 2], -float(T[:3, 2] @ T[:3, 3]))
+    out, _ = resolve_overlaps(moved, ground)
+    ref, _ = resolve_overlaps([a, b], Ground())
+    for x, y in zip(out, ref):
+        assert x.mesh.volume == pytest.approx(y.mesh.volume, rel=5e-3)  # up to the directions sampled
+
+
+def test_apart_touching_or_deforming_objects_are_left_alone():
     a = _box("box_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
     b = _box("box_1", (0.1, 0.1, 0.1), (0.1, 0, 0.05))  # faces touch, nothing shared
-    c = _box("box_2", (0.1, 0.1, 0.1), (0.02, 0, 0.05), motion="rigid")
+    m = trimesh.creation.box((0.1, 0.1, 0.1))
+    c = Instance("box_2", "deformable", Mesh(m.vertices, m.faces), make_pose(t=(0.02, 0, 0.05))[None].repeat(3, 0),
+                 vertices=np.repeat(np.asarray(m.vertices)[None], 3, 0))
     out, notes = resolve_overlaps([a, b, c], Ground())
     assert out == [a, b, c] and notes == []

@@ -193,3 +193,36 @@ def test_bad_inputs_say_what_is_wrong(single_view):
     rgb_only = ArraySequence(np.stack([f.color for f in seq]))
     with pytest.raises(InputError, match="depth"):
         reconstruct_mesh(rgb_only, scene.camera, masks, 0)
+
+
+
+def test_a_pinched_level_set_is_retried_smoothed(monkeypatch):
+    """Marching cubes can pinch two solids into one edge shared by four faces (seen on a small
+    bracket, 4d seed 0): the surface stage retries on a smoothed field instead of dropping the object."""
+    import trimesh
+
+    from ovow.recon import mesh as M
+    from ovow.scene import edges_watertight
+
+    box = trimesh.creation.box([0.02, 0.02, 0.02])
+    pinched = trimesh.Trimesh(box.vertices, box.faces[:-1])  # what _clean sees as an open surface
+    with pytest.raises(M.OpenSurfaceError):
+        M._clean(np.asarray(pinched.vertices), np.asarray(pinched.faces), M.MeshConfig())
+
+    fields = []
+    real = M._marching_cubes
+
+    def first_pinched(field, origin, voxel):
+        fields.append(field)
+        if len(fields) == 1:
+            return np.asarray(pinched.vertices), np.asarray(pinched.faces)
+        return real(field, origin, voxel)
+
+    monkeypatch.setattr(M, "_marching_cubes", first_pinched)
+    grid = M._Grid(np.zeros(3), 0.004, (14, 14, 14))
+    occ = np.zeros(grid.shape, bool)
+    occ[3:11, 3:11, 3:11] = True
+    n = occ.size
+    verts, faces = M._surface(grid, occ.ravel(), np.zeros(n, np.float32), np.zeros(n, bool), M.MeshConfig())
+    assert len(fields) == 2 and not np.array_equal(fields[0], fields[1])  # the retry saw a smoothed field
+    assert edges_watertight(faces) and len(verts) > 0

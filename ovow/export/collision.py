@@ -121,6 +121,7 @@ class HullSet:
     seconds : wall time this call spent on the mesh (cache reads included)
     fallback_reason : why CoACD's result was not used, or None
     cached : True when read from the cache
+    clipped_by : labels of the neighbours these hulls were clipped against (see :mod:`ovow.export.hullfit`)
     """
 
     hulls: tuple[tuple[np.ndarray, np.ndarray], ...]
@@ -128,6 +129,7 @@ class HullSet:
     seconds: float
     fallback_reason: str | None = None
     cached: bool = False
+    clipped_by: tuple[str, ...] = ()
 
     def __post_init__(self):
         frozen = []
@@ -481,11 +483,16 @@ def scene_hulls(
     *,
     cache_dir: Path | str | bool | None = None,
     workers: int | None = None,
+    fit: bool = True,
 ) -> dict[str, HullSet]:
     """``{label: HullSet}`` for every instance, decomposed in parallel across ``workers`` processes
     (default: the usable cores). Deformables get the hulls of their template mesh (exporters
     that simulate them as flex bodies do not use them). Identical meshes are decomposed once.
-    ``cache_dir`` as for :func:`decompose`."""
+    ``cache_dir`` as for :func:`decompose`. ``fit``: clip the hulls of objects at rest together
+    where they overlap (:func:`ovow.export.hullfit.fit_hulls`); the cache holds the unfitted
+    decomposition, a function of the mesh alone, and the fit (which depends on the poses) runs each call."""
+    from ovow.export.hullfit import fit_hulls
+
     preset = resolve_preset(preset)
     cache_dir = resolve_cache_dir(cache_dir)
     jobs: dict[str, _Job] = {}
@@ -498,7 +505,8 @@ def scene_hulls(
         by_label[inst.label] = jobs[key]
     todo = [j for j in jobs.values() if j.result is None]
     _run_jobs(todo, _workers(workers, len(todo)), cache_dir)
-    return {label: job.result for label, job in by_label.items()}
+    hulls = {label: job.result for label, job in by_label.items()}
+    return fit_hulls(scene, hulls) if fit else hulls
 
 
 def collision_report(hulls: dict[str, HullSet]) -> dict:
@@ -510,6 +518,7 @@ def collision_report(hulls: dict[str, HullSet]) -> dict:
             "seconds": round(hs.seconds, 3),
             "cached": hs.cached,
             "fallback_reason": hs.fallback_reason,
+            "clipped_by": list(hs.clipped_by),
         }
         for label, hs in sorted(hulls.items())
     }

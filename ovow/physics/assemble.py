@@ -14,7 +14,9 @@
 
 Extensions to the paper, each a documented :class:`AssemblyConfig` field: static objects
 settle without the delta_max cap (``cap_static``), a mover that never touches anything is
-offset whole (``offset_movers``), a drop stops on the first surface below, floor
+offset whole (``offset_movers``), an object tilted a little on the ground is first laid
+flat on its nearest resting face (``level_tilt_deg``, see
+:func:`ovow.physics.contact.level_on_ground`), a drop stops on the first surface below, floor
 candidates must be filmed from above (``max_camera_roll_deg``), and candidates are scored
 per object (see :func:`ovow.physics.ground.score_plane`).
 
@@ -31,7 +33,7 @@ import numpy as np
 
 from ovow.errors import AssemblyError
 from ovow.physics.config import AssemblyConfig, with_overrides
-from ovow.physics.contact import Body, ContactCloud, Settled, settle_frame
+from ovow.physics.contact import Body, ContactCloud, Settled, clearance_below, level_on_ground, settle_frame
 from ovow.physics.ground import alignment, apply_alignment, estimate_ground
 from ovow.progress import progress
 from ovow.scene import Motion, Scene, thaw
@@ -71,6 +73,9 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     ground_info["tilt_deg"] = float(np.degrees(np.arccos(np.clip(ground.normal[2], -1.0, 1.0))))
     ground_info["align"] = T.tolist()
     aligned = apply_alignment(scene, T)
+    aligned, levelled = level_on_ground(
+        aligned, config.level_tilt_deg, config.tau_contact * diagonal, config.level_min_face, config.level_min_tilt_deg
+    )
 
     dz, records = _settle(aligned, clouds, diagonal, config)
     shifted = shift_z(aligned, dict(zip(aligned.labels, dz)))
@@ -78,6 +83,7 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     meta["assembly"] = {
         "objects": records,
         "ground": ground_info,
+        "levelled_deg": levelled,
         "diagonal_m": diagonal,
         "tolerances_m": {k: getattr(config, k) * diagonal for k in ("eps", "delta_max", "tau_contact")},
         "config": dataclasses.asdict(config),
@@ -207,6 +213,10 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
             # a mover that never touches anything in the whole video is offset, not flying
             for i in movers:
                 offsets[i] = max(0.0, min(r.gap for r in mover_results[i]) - eps)
+            # the gap is to the support the centre rule picked ("ground" for a slab whose middle rests
+            # on a block and whose ends hang beside it): never drop a mover farther than any surface under it
+            for i in np.flatnonzero(offsets):
+                offsets[i] = max(0.0, min(offsets[i], _clearance_below(scene, clouds, i, dz, kw["min_normal_z"]) - eps))
             if offsets.any():
                 first = mover_results
                 dz[movers] = -offsets[movers, None]
@@ -222,6 +232,19 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
         inst.label: _record(inst.motion, dz[i], results[i], offsets[i]) for i, inst in enumerate(scene.instances)
     }
     return dz, records
+
+
+def _clearance_below(scene: Scene, clouds, i: int, dz: np.ndarray, min_normal_z: float) -> float:
+    """Smallest vertical clearance (m) over the video between any contact point of instance ``i`` and the
+    upward surface of another object under it (the others corrected by ``dz``); see :func:`clearance_below`."""
+    n, T = dz.shape
+    best = np.inf
+    for t in range(T):
+        (body,) = _bodies(scene, clouds, [i], t, True, [np.inf] * n, dz)
+        points = body.world(np.arange(len(body.cloud.points)))
+        for other in _bodies(scene, clouds, [j for j in range(n) if j != i], t, False, [np.inf] * n, dz):
+            best = min(best, clearance_below(points, other, min_normal_z))
+    return best
 
 
 def _settle_movers(scene: Scene, clouds, static: list[int], movers: list[int], caps, dz: np.ndarray, kw: dict):

@@ -58,6 +58,17 @@ class AssemblyConfig:
     tessellation, and the cost per frame does not grow with the mesh."""
     support_min_normal_z: float = 0.5
     """An object surface supports another only where its normal has z >= this (cos 60 deg)."""
+    level_tilt_deg: float = 15.0
+    """An object standing on the ground whose nearest resting face (a face of its convex hull under
+    its centre of mass) is tilted by at most this is turned to lie flat on it before contact
+    projection; 0 turns nothing (extension: eq. 12 moves objects along gravity only, and a tilted
+    object left on one edge tips over in simulation)."""
+    level_min_tilt_deg: float = 0.5
+    """... and tilted by more than this: a smaller tilt does not tip anything over, and a pose left
+    as it was keeps the order in which contact projection settles near-level objects."""
+    level_min_face: float = 0.005
+    """Only hull faces of at least this fraction of the hull's area count as faces to lay an object
+    on: the facets of a tessellated sphere do not (it rolls over them)."""
     ground: str = "auto"
     """'auto': RANSAC on the cloud (or the objects' points when none is given); 'scene': keep scene.ground."""
     seed: int = 0
@@ -68,7 +79,8 @@ class AssemblyConfig:
         for name in ("p_contact", "p_bot"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "smooth_lambda", "max_camera_roll_deg"):
+        for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "smooth_lambda", "max_camera_roll_deg",
+                     "level_tilt_deg", "level_min_tilt_deg", "level_min_face"):
             if not getattr(self, name) >= 0.0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("n_plane", "n_asm", "ransac_iterations", "ransac_points"):

@@ -1,17 +1,20 @@
 """Contact projection (paper eq. 11-12) and inter-object support (eq. 13) in a gravity-aligned world.
 
 The world here is already aligned (ground z = 0, +Z up), so the signed distance to the
-ground of a point is its z. Corrections move objects along the gravity axis only.
+ground of a point is its z. Corrections move objects along the gravity axis only, after
+objects standing on the ground are laid flat on their nearest resting face
+(:func:`level_on_ground`, an extension).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ovow.errors import require
-from ovow.scene import Mesh
+from ovow.scene import Mesh, Scene
 
 
 def mesh_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -210,6 +213,33 @@ def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: flo
     return float(gap[near].min())
 
 
+def clearance_below(points: np.ndarray, body: Body, min_normal_z: float) -> float:
+    """Smallest vertical gap (m) from any of the world ``points`` (P, 3) down to the upward surface of ``body``.
+
+    Unlike :func:`support_gap` there is no centre rule and no bottom set: this bounds how far
+    an object may be lowered without passing into ``body`` (a slab bent over a block has its
+    lowest points, and their centre, beside the block). Points more than the cloud spacing
+    below ``body``'s surface are beside or under it, not above, and do not count; ``inf``
+    when no point is over ``body``.
+    """
+    lo, hi = body.world_bounds()
+    if (points[:, :2].min(axis=0) > hi[:2]).any() or (points[:, :2].max(axis=0) < lo[:2]).any():
+        return np.inf
+    tree, top, normals = body.cloud.upward(body.R, body.t, min_normal_z)
+    if tree is None:
+        return np.inf
+    dist, nn = tree.query(points[:, :2], distance_upper_bound=body.cloud.spacing)
+    found = np.isfinite(dist)
+    if not found.any():
+        return np.inf
+    p, q, n = points[found], top[nn[found]], normals[nn[found]]
+    # height of the nearest upward point's tangent plane under each point, as in support_gap
+    h = q[:, 2] + body.dz - (n[:, 0] * (p[:, 0] - q[:, 0]) + n[:, 1] * (p[:, 1] - q[:, 1])) / n[:, 2]
+    gap = p[:, 2] - h
+    above = gap >= -body.cloud.spacing
+    return float(gap[above].min()) if above.any() else np.inf
+
+
 def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_asm: int, min_normal_z: float) -> list[Settled]:
     """Contact projection with inter-object support for one frame (eq. 11-13), ``n_asm`` passes.
 
@@ -241,8 +271,116 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
                     first_gap[i] = d_min
                 before = body.dz
                 step = correction(d_min, eps, body.cap)
+                if step < 0 and support == "ground" and settled:
+                    # a drop to the ground stops at any surface under the object, not only under its bottom set
+                    every = body.world(np.arange(len(body.cloud.points)))
+                    below = min(clearance_below(every, other, min_normal_z) for other in settled)
+                    step = max(step, min(0.0, eps - below))
                 body.dz += step
                 contact = d_min + step <= eps * (1 + 1e-9)
                 out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i], contact)
             settled.append(body)
     return out
+
+
+def resting_normals(mesh: Mesh, com: np.ndarray, min_face: float = 0.0) -> np.ndarray:
+    """(K, 3) outward unit normals (object frame) of the convex hull faces the object can rest on.
+
+    A rigid body lies still on a plane only on a face of its convex hull whose polygon holds
+    the vertical projection of its centre of mass ``com`` (3,) (object frame, metres); on any
+    other face it tips. Coplanar hull triangles form one face; faces smaller than
+    ``min_face`` of the hull's area are left out (the facets of a tessellated curve, which
+    a curved object rolls over rather than stands on).
+    """
+    trimesh = require("trimesh", "resting orientations")
+    hull = trimesh.convex.convex_hull(np.asarray(mesh.vertices, np.float64))
+    tri = hull.triangles
+    n = hull.face_normals
+    # the centre of mass projected on each triangle's plane, then a barycentric inside test
+    p = com - np.einsum("fi,fi->f", com - tri[:, 0], n)[:, None] * n
+    with np.errstate(divide="ignore", invalid="ignore"):  # a sliver triangle gives NaN: not inside
+        inside = (trimesh.triangles.points_to_barycentric(tri, p) >= -1e-9).all(axis=1)
+    group = np.arange(len(n))  # each triangle its own face, unless part of a coplanar facet
+    area = hull.area_faces.copy()
+    for k, faces in enumerate(hull.facets):
+        group[faces] = len(n) + k
+        area[faces] = hull.facets_area[k]
+    keep = inside & (area >= min_face * hull.area)
+    _, first = np.unique(group[keep], return_index=True)
+    return n[keep][first]
+
+
+def level_rotation(R: np.ndarray, normals: np.ndarray, max_tilt_deg: float, min_tilt_deg: float = 0.0) -> np.ndarray:
+    """(3, 3) world rotation that lays the resting face nearest to the floor flat, or the identity.
+
+    ``R`` (3, 3) is the object's orientation; ``normals`` (K, 3) its resting faces' normals
+    (object frame, :func:`resting_normals`). The face whose normal is closest to straight
+    down is turned flat when it is within ``max_tilt_deg`` of it (a small tracking or
+    fitting error); farther than that the object is leaning on something, and is left alone,
+    and so it is when the face is within ``min_tilt_deg`` of flat already.
+    """
+    if not len(normals):
+        return np.eye(3)
+    world = normals @ R.T
+    k = int(np.argmin(world[:, 2]))
+    n = world[k]
+    cos = float(np.clip(-n[2], -1.0, 1.0))
+    if not min_tilt_deg < np.degrees(np.arccos(cos)) <= max_tilt_deg:
+        return np.eye(3)
+    axis = np.cross(n, [0.0, 0.0, -1.0])
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.eye(3)
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, cos)).as_matrix()
+
+
+def level_on_ground(
+    scene: Scene, max_tilt_deg: float, reach: float, min_face: float, min_tilt_deg: float = 0.0
+) -> tuple[Scene, dict[str, float]]:
+    """Rigid and static objects standing on the ground turned to lie flat on their nearest resting face.
+
+    Contact projection (eq. 12) moves objects along gravity only, so an object whose pose is
+    tilted by a few degrees (tracking drift, a fit to a partial view) ends on the ground on
+    one edge, and a simulator tips it over onto a face. Here, at every frame where the
+    object's lowest hull point is within ``reach`` (m) of the ground (the world is aligned:
+    ground z = 0), it is turned about its centre of mass by the rotation of
+    :func:`level_rotation` (tilts between ``min_tilt_deg`` and ``max_tilt_deg``) onto its
+    resting faces of at least ``min_face`` of its hull's area
+    (:func:`resting_normals`); the height is left to contact projection. Objects on other
+    objects are left as they are (their support need not be level). Deformables are skipped.
+
+    Returns the new scene and ``{label: largest correction (deg)}`` for the objects turned.
+    """
+    from ovow.export.inertia import mass_properties
+    from ovow.scene import Motion
+
+    trimesh = require("trimesh", "levelling")
+    instances, turned = [], {}
+    for inst in scene.instances:
+        if inst.motion == Motion.DEFORMABLE:
+            instances.append(inst)
+            continue
+        com = mass_properties(inst).com
+        normals = resting_normals(inst.mesh, com, min_face)
+        corner = np.asarray(trimesh.convex.convex_hull(np.asarray(inst.mesh.vertices, np.float64)).vertices)
+        poses = inst.poses.copy()
+        frames = [0] if inst.motion == Motion.STATIC else range(len(poses))  # a static object has one pose
+        largest = 0.0
+        for t in frames:
+            R, p = poses[t, :3, :3], poses[t, :3, 3]
+            if float((corner @ R[2]).min() + p[2]) > reach:
+                continue
+            Q = level_rotation(R, normals, max_tilt_deg, min_tilt_deg)
+            c = R @ com + p
+            poses[t, :3, :3] = Q @ R
+            poses[t, :3, 3] = Q @ (p - c) + c
+            largest = max(largest, float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1.0) / 2.0, -1.0, 1.0)))))
+        if inst.motion == Motion.STATIC:
+            poses[:] = poses[0]
+        if largest > 0:
+            turned[inst.label] = largest
+            inst = dataclasses.replace(inst, poses=poses)
+        instances.append(inst)
+    return scene.with_instances(instances), turned

@@ -390,8 +390,17 @@ def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarra
     use = observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0) & (np.abs(t_vox - sdf) <= 2.0)
     field = np.where(use, t_vox, sdf)
     field = np.pad(field, 1, constant_values=10.0)  # closed surface: the border is outside
-    verts, faces = _marching_cubes(field, grid.origin - grid.voxel, grid.voxel)
-    return _clean(verts, faces, config)
+    try:
+        return _clean(*_marching_cubes(field, grid.origin - grid.voxel, grid.voxel), config)
+    except OpenSurfaceError:
+        # two solid voxels meeting at one edge or corner pinch the level set into a non-manifold
+        # edge; a slightly smoothed field opens the pinch (the object's thinnest parts lose a little)
+        smooth = ndimage.gaussian_filter(field, 0.7, mode="nearest")
+        return _clean(*_marching_cubes(smooth, grid.origin - grid.voxel, grid.voxel), config)
+
+
+class OpenSurfaceError(ReconstructionError):
+    """Marching cubes gave a surface that is not a closed manifold."""
 
 
 def _marching_cubes(field: np.ndarray, origin: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -417,7 +426,7 @@ def _clean(verts: np.ndarray, faces: np.ndarray, config: MeshConfig) -> tuple[np
     if tm.volume < 0:
         tm.invert()
     if not edges_watertight(np.asarray(tm.faces)):
-        raise ReconstructionError("marching cubes gave an open surface; please report this input")
+        raise OpenSurfaceError("marching cubes gave an open surface; please report this input")
     trimesh.smoothing.filter_taubin(tm, lamb=0.5, nu=-0.53, iterations=config.smooth_iterations)
     if len(tm.vertices) > config.max_vertices:
         tm = _decimate(tm, config.max_vertices)

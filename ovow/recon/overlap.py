@@ -1,27 +1,55 @@
-"""Resolve interpenetration between reconstructed static objects (before assembly).
+"""Resolve interpenetration between reconstructed objects (before assembly).
 
 Each object's unseen volume is completed on its own (down to its support, by symmetry),
 so where objects stand close or are stacked, two completions can claim the same space,
-and a simulator then pushes them apart violently. The volume two static objects share
-is given to the one with the **lower top**: in a stack that is the object below, whose
-sides were observed around the shared region, while the upper object's part there is the
-fill below what the camera saw; side by side, the taller object's completion is what ran
-into its neighbour. The other mesh becomes ``it - lower`` (manifold3d boolean difference),
-so a stacked object ends on the surface of the one below it. Tops, not bottoms, decide:
-an upper object filled down to the floor has the same bottom as the one it stands on.
+and a simulator then pushes them apart violently. The shared volume ``I = A & B``
+(manifold3d booleans, so the results stay watertight) is given back in one of two ways:
+
+- **stacked**: the top of the lower object was seen, while the upper object's part in
+  ``I`` is the fill below what the camera saw; the object with the **higher top** becomes
+  ``it - lower`` and ends on the surface of the one below. A pair is stacked when the
+  object with the higher top was filled down to a plane above the other's bottom (the
+  reconstruction found it standing on an object), or when ``I`` is thinnest along the
+  gravity axis and covers most of that object's footprint (an upper object filled down
+  to the floor through the one it stands on). Tops, not bottoms, decide which is upper:
+  such an upper object has the same bottom as the one it stands on.
+- **side by side** (otherwise): each object's face towards the other is hidden from the
+  camera (by the other object) and was filled in, so neither completion is more
+  trustworthy. ``I`` is split by the upright plane through its centre across its
+  thinnest horizontal direction, and each object loses what lies on the other's side
+  of it over ``I``'s footprint (its half of ``I``, and any lip of the taller one hanging
+  over the shorter one): the two end in contact on that plane.
+
+Static objects are compared at their one pose; a mover is compared with the others at
+the first frame, where the exported model starts (a mover's completion that runs into a
+neighbour there runs into it at every frame it passes).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
 from ovow.errors import require
 from ovow.scene import Ground, Instance, Mesh, Motion
 
-#: shared volume (fraction of the smaller object) below which two objects are left alone
-MIN_SHARED = 0.01
+
+@dataclass(frozen=True)
+class OverlapConfig:
+    """When and how shared volume between two reconstructions is removed."""
+
+    #: shared volume (fraction of the smaller object) below which two objects are left alone
+    min_shared: float = 0.01
+    #: an object whose bottom is this far (m) above the other's was filled down to an object below it
+    raised: float = 0.01
+    #: ``I`` thinnest within this angle (deg) of the gravity axis ...
+    stacked_angle_deg: float = 45.0
+    #: ... and covering this fraction of the upper object's footprint is a stack filled through
+    stacked_cover: float = 0.8
+    #: directions searched for the thinnest extent of ``I``
+    n_directions: int = 256
 
 
 def _world(inst: Instance) -> np.ndarray:
@@ -42,54 +70,133 @@ def _colours(old: Instance, new_world: np.ndarray) -> np.ndarray | None:
     return old.mesh.vertex_colors[idx]
 
 
-def _cut(manifold3d, upper: Instance, lower: Instance) -> Instance | None:
-    """``upper`` minus ``lower`` (both at their constant pose), or None when the cut fails."""
-    a = _manifold(manifold3d, _world(upper), upper.mesh.faces)
-    b = _manifold(manifold3d, _world(lower), lower.mesh.faces)
-    parts = (a - b).decompose()
+def _instance_from(inst: Instance, manifold) -> Instance | None:
+    """``inst`` with the (world frame, frame 0) largest part of ``manifold`` as its mesh, or None when unusable."""
+    parts = manifold.decompose()
     if not parts:
         return None
-    part = max(parts, key=lambda m: m.volume())
-    mesh = part.to_mesh()
+    mesh = max(parts, key=lambda m: m.volume()).to_mesh()
     world = np.asarray(mesh.vert_properties, np.float64)[:, :3]
     faces = np.asarray(mesh.tri_verts, np.int64)
-    pose = upper.poses[0]
+    pose = inst.poses[0]
     local = (world - pose[:3, 3]) @ pose[:3, :3]
     try:
-        cut = Mesh(local, faces, vertex_colors=_colours(upper, world))
+        cut = Mesh(local, faces, vertex_colors=_colours(inst, world))
     except ValueError:
         return None
     if not cut.watertight or cut.volume <= 0:
         return None
-    return dataclasses.replace(upper, mesh=cut)
+    return dataclasses.replace(inst, mesh=cut)
 
 
-def resolve_overlaps(instances: list[Instance], support: Ground | None) -> tuple[list[Instance], list[str]]:
-    """Static instances with shared volume: the one with the higher top is cut by the other.
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit directions spread over a half-sphere (Fibonacci); a direction and its opposite
+    give the same extent, so half is enough."""
+    k = np.arange(n) + 0.5
+    z = k / n
+    phi = np.pi * (1 + 5**0.5) * k
+    r = np.sqrt(1 - z**2)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
-    Returns the new instance list (same order) and a note per cut made or refused.
+
+def horizontal_directions(n: int, up: np.ndarray) -> np.ndarray:
+    """(n, 3) unit directions across ``up`` over half a turn."""
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    a = np.pi * (np.arange(n) + 0.5) / n
+    return np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2
+
+
+def thinnest_direction(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """The row of ``directions`` (K, 3) along which ``points`` (N, 3) have the smallest extent."""
+    proj = points @ directions.T
+    return directions[int(np.argmin(proj.max(axis=0) - proj.min(axis=0)))]
+
+
+def _footprint(points: np.ndarray, up: np.ndarray) -> float:
+    """Area (m^2) of the convex hull of ``points`` (N, 3) seen along ``up``."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    flat = horizontal_directions(2, up)
+    try:
+        return float(ConvexHull(points @ np.stack([flat[0], np.cross(up, flat[0])], axis=1)).volume)
+    except QhullError:  # flat in plan
+        return 0.0
+
+
+def _stacked(wi: np.ndarray, wj: np.ndarray, shared_points: np.ndarray, up: np.ndarray, config: OverlapConfig) -> bool:
+    """Whether the object with the higher top (world vertices ``wi`` or ``wj``) stands on the other."""
+    hi, hj = wi @ up, wj @ up
+    upper, other = (hi, hj) if hi.max() > hj.max() else (hj, hi)
+    if upper.min() > other.min() + config.raised:
+        return True
+    direction = thinnest_direction(shared_points, sphere_directions(config.n_directions))
+    if abs(direction @ up) < np.cos(np.radians(config.stacked_angle_deg)):
+        return False
+    w_upper = wi if hi.max() > hj.max() else wj
+    return _footprint(shared_points, up) >= config.stacked_cover * _footprint(w_upper, up)
+
+
+def _split(manifold3d, a: Instance, b: Instance, ma, mb, shared, direction: np.ndarray, up: np.ndarray):
+    """Both objects cut by the upright plane across ``direction`` through the centre of ``shared``.
+
+    Each loses what lies on the other's side of the plane within the upright prism over
+    ``shared``: its half of the shared volume, and any part of the taller one's completion
+    that hangs over the shorter one beyond the plane (a lip that would rest on it).
     """
+    points = np.asarray(shared.to_mesh().vert_properties, np.float64)[:, :3]
+    centre = points.mean(axis=0)
+    if direction @ (_world(b).mean(axis=0) - _world(a).mean(axis=0)) < 0:
+        direction = -direction  # from a towards b
+    offset = float(direction @ centre)
+    reach = float(np.ptp(np.concatenate([_world(a), _world(b)]) @ up)) + 1.0  # past both objects along gravity
+    prism = manifold3d.Manifold.hull_points(np.concatenate([points + reach * up, points - reach * up]).tolist())
+    b_side, a_side = prism.split_by_plane(direction.tolist(), offset)
+    return _instance_from(a, ma - b_side), _instance_from(b, mb - a_side)
+
+
+def resolve_overlaps(
+    instances: list[Instance], support: Ground | None, config: OverlapConfig | None = None
+) -> tuple[list[Instance], list[str]]:
+    """Rigid and static instances with shared volume at the first frame, made to touch instead.
+
+    Returns the new instance list (same order) and a note per change made or refused.
+    Deformables are left alone (their shape changes from frame to frame).
+    """
+    config = config or OverlapConfig()
     manifold3d = require("manifold3d", "overlap removal")
     up = np.array([0.0, 0.0, 1.0]) if support is None else support.normal
     out = list(instances)
     notes: list[str] = []
-    static = [i for i, inst in enumerate(out) if inst.motion == Motion.STATIC]
-    for ai, i in enumerate(static):
-        for j in static[ai + 1 :]:
+    solid = [i for i, inst in enumerate(out) if inst.motion != Motion.DEFORMABLE]
+    for ai, i in enumerate(solid):
+        for j in solid[ai + 1 :]:
             wi, wj = _world(out[i]), _world(out[j])
             if (wi.max(0) < wj.min(0)).any() or (wj.max(0) < wi.min(0)).any():
                 continue  # boxes apart: nothing shared
             mi = _manifold(manifold3d, wi, out[i].mesh.faces)
             mj = _manifold(manifold3d, wj, out[j].mesh.faces)
-            shared = (mi ^ mj).volume()
-            if shared <= MIN_SHARED * min(mi.volume(), mj.volume()):
+            shared = mi ^ mj
+            volume = shared.volume()
+            if volume <= config.min_shared * min(mi.volume(), mj.volume()):
                 continue
-            upper, lower = (i, j) if (wi @ up).max() > (wj @ up).max() else (j, i)
-            cut = _cut(manifold3d, out[upper], out[lower])
-            label_u, label_l = out[upper].label, out[lower].label
-            if cut is None:
-                notes.append(f"{label_u} and {label_l} share {shared * 1e6:.0f} cm^3; the cut failed, left as is")
+            label_i, label_j = out[i].label, out[j].label
+            points = np.asarray(shared.to_mesh().vert_properties, np.float64)[:, :3]
+            if _stacked(wi, wj, points, up, config):
+                upper, lower = (i, j) if (wi @ up).max() > (wj @ up).max() else (j, i)
+                cut = _instance_from(out[upper], (mi if upper == i else mj) - (mj if upper == i else mi))
+                if cut is None:
+                    notes.append(f"{label_i} and {label_j} share {volume * 1e6:.0f} cm^3; the cut failed, left as is")
+                    continue
+                out[upper] = cut
+                notes.append(f"{out[upper].label} cut by {out[lower].label} ({volume * 1e6:.0f} cm^3 shared, stacked)")
                 continue
-            out[upper] = cut
-            notes.append(f"{label_u} cut by {label_l} ({shared * 1e6:.0f} cm^3 shared)")
+            direction = thinnest_direction(points, horizontal_directions(config.n_directions, up))
+            new_i, new_j = _split(manifold3d, out[i], out[j], mi, mj, shared, direction, up)
+            if new_i is None or new_j is None:
+                notes.append(f"{label_i} and {label_j} share {volume * 1e6:.0f} cm^3; the split failed, left as is")
+                continue
+            out[i], out[j] = new_i, new_j
+            notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side)")
     return out, notes
