@@ -282,3 +282,14 @@ def test_exported_camera_has_the_input_intrinsics(tmp_path):
         geom_ids = seg[max(v - 1, 0): v + 2, max(u - 1, 0): u + 2, 0]
         bodies = {model.geom_bodyid[g] for g in geom_ids.ravel() if g >= 0}
         assert model.body(inst.label).id in bodies, f"{inst.label} not rendered at ({u}, {v})"
+
+
+def test_two_deformables_beside_rigid_meshes(tmp_path):
+    """Every flex compiles and keeps its own nodes when the scene also holds rigid meshes."""
+    scene, _ = _squash_scene(4)
+    ball = next(inst for inst in scene.instances if inst.label == "ball_2")
+    other = dataclasses.replace(ball, label="ball_3", poses=ball.poses @ make_pose(t=[0.25, 0.2, 0.0]))
+    scene = scene.with_instances([*scene.instances, other])
+    model, _ = load_mujoco(scene, collision="hull", cache_dir=tmp_path)
+    assert model.nflex == 2 and not any(model.mesh(i).name.endswith("__tets") for i in range(model.nmesh))
+    assert model.nkey == 4

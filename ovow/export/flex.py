@@ -204,6 +204,9 @@ def node_displacements(instance: Instance, points: np.ndarray, config: FlexConfi
 
 # --------------------------------------------------------------------------- MjSpec
 
+#: name suffix of the temporary mesh asset that carries a flex's tetrahedra into ``make_flex``
+TET_HELPER_SUFFIX = "__tets"
+
 
 def add_flex(spec, body, name: str, instance: Instance, points: np.ndarray, tets: np.ndarray, config: FlexConfig):
     """Add the flex ``name`` of ``instance`` under ``body`` (a jointless / mocap body in ``spec``).
@@ -214,7 +217,7 @@ def add_flex(spec, body, name: str, instance: Instance, points: np.ndarray, tets
     """
     from ovow.export.materials import base_rgba
 
-    helper = spec.add_mesh(name=f"{name}__tets")
+    helper = spec.add_mesh(name=f"{name}{TET_HELPER_SUFFIX}")
     helper.usernode = points.ravel().tolist()
     helper.uservert = points.ravel().tolist()
     helper.usertet = tets.ravel().tolist()
@@ -228,8 +231,8 @@ def add_flex(spec, body, name: str, instance: Instance, points: np.ndarray, tets
         mass=instance.effective_mass(),
         radius=config.radius,
     )
-    # make_flex copied the tetrahedra; the helper asset would only bloat the XML
-    spec.delete(helper)
+    # make_flex copied the tetrahedra; build_spec deletes the helper asset (TET_HELPER_SUFFIX) once every
+    # flex is made: deleting it here breaks the next make_flex in a spec that holds other meshes (MuJoCo 4.0.1)
     flex.young = config.young
     flex.poisson = config.poisson
     flex.damping = config.damping

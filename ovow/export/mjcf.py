@@ -406,6 +406,10 @@ def build_spec(
             props = _add_rigid(spec, inst, name, frame, hulls[inst.label], material, rgba, assets, config, welded=welded)
             report["mass"][inst.label] = props.mass
     if deformation:
+        from ovow.export.flex import TET_HELPER_SUFFIX
+
+        for helper in [m for m in spec.meshes if m.name.endswith(TET_HELPER_SUFFIX)]:
+            spec.delete(helper)  # make_flex copied the tetrahedra; the helper assets would only bloat the XML
         spec.add_text(name="ovow_deformation", data=DEFORMATION_FILE)
     spec.assets = assets
     _add_keyframes(spec, scene, names, flex_nodes, cam_pos, cam_quat, config)
