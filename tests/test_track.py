@@ -142,3 +142,64 @@ def test_bad_inputs():
         track_instance(seq, camera, masks[:2], mesh, 0, poses[0])
     with pytest.raises(InputError, match="anchor"):
         track_instance(seq, camera, masks, mesh, 7, poses[0])
+
+
+def _flat_scene(T: int, silhouette_weight: float):
+    """A thin slab turning in place, seen from almost straight above: its depth is one plane, so
+    only the outline of its mask shows the turn. Returns (rotation errors (deg), result)."""
+    import trimesh
+
+    slab = trimesh.creation.box([0.14, 0.08, 0.012])
+    mesh = Mesh(slab.vertices, slab.faces)
+    poses = np.stack([make_pose(_yaw(0.5 * t / T), [0.0, 0.0, 0.006]) for t in range(T)])
+    table = trimesh.creation.box([3.0, 3.0, 0.02])
+    table.apply_translation([0, 0, -0.01])
+    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
+    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at([0.0, -0.03, 0.45], [0, 0, 0])[None], T, 0), 160, 160)
+    seq = render_rgbd([mesh, Mesh(table.vertices, table.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
+                      camera)
+    masks = np.stack([f.mask == 1 for f in seq])
+    result = track_instance(seq, camera, masks, mesh, 0, poses[0], config=TrackConfig(silhouette_weight=silhouette_weight))
+    return _errors(result, poses)[1], result
+
+
+def test_mask_outline_sees_a_flat_object_turn():
+    r_err, result = _flat_scene(10, TrackConfig().silhouette_weight)
+    assert r_err.max() < 1.5, r_err
+    assert (result.fitness > 0.9).all()
+    # depth alone cannot see the turn: the pose keeps the prediction and falls behind
+    r_blind, _ = _flat_scene(10, 0.0)
+    assert r_blind.max() > 10.0, r_blind
+
+
+def test_ransac_recovers_a_transform_through_outliers_and_is_repeatable():
+    from ovow.recon.track import _ransac_rigid
+
+    rng = np.random.default_rng(3)
+    P = rng.uniform(-0.1, 0.1, (200, 3))
+    truth = make_pose(_yaw(1.1) @ np.array([[1, 0, 0], [0, 0.6, -0.8], [0, 0.8, 0.6]]), [0.3, -0.2, 0.5])
+    Q = P @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 1e-4, P.shape)
+    wrong = rng.random(200) < 0.6  # 60 % false matches
+    Q[wrong] = rng.uniform(-0.1, 0.1, (wrong.sum(), 3))
+    found = _ransac_rigid(P, Q, 0.002, 50000, seed=0)
+    assert np.abs(found - truth).max() < 1e-3
+    assert np.array_equal(found, _ransac_rigid(P, Q, 0.002, 50000, seed=0))
+    assert _ransac_rigid(P[:2], Q[:2], 0.002, 100, seed=0) is None
+
+
+def test_global_registration_is_repeatable():
+    """Open3D's multi-threaded RANSAC returned different poses for the same frame; ours may not."""
+    from ovow.recon.track import _Registrar
+
+    seq, camera, masks, mesh, poses = _scene(8, jump_at=4)
+    reg = _Registrar(mesh, TrackConfig())
+    obs = reg.observe(seq, camera, masks, 5)
+    first = reg.global_registration(obs)
+    assert first is not None
+    for _ in range(3):
+        assert np.array_equal(reg.global_registration(obs), first)
+    T_cam, fitness, _ = reg.icp(obs, first)
+    assert fitness > 0.9
+    truth = camera.world_to_camera[5] @ poses[5]
+    # the box's centre is its origin, so the position is right whichever symmetric turn was found
+    assert np.linalg.norm(T_cam[:3, 3] - truth[:3, 3]) < 0.005

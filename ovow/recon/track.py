@@ -9,16 +9,22 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   (Open3D ray casting). Motions point-to-plane ICP cannot observe are handled explicitly
   (the near-null space of its normal equations): sliding along flat faces is fixed from the
   two clouds' centroids (sampled the same way, they differ by the pose error), and the spin
-  of a rotationally symmetric object keeps the prediction instead of drifting. This is what
-  the paper's "coloured ICP where geometry is weak" is for; it needs texture, this does not.
+  of a rotationally symmetric object keeps the prediction instead of drifting.
+- Last, the *outline* of the mask pins what depth alone cannot: a book or a tray seen from
+  above is one plane to ICP, so its turn in that plane went unseen and the pose drifted with
+  a wrong velocity (30-180 deg on the 4d benchmark). Gauss-Newton on the point-to-plane
+  residuals together with the rendered silhouette's outline against the observed mask's
+  signed distance (:meth:`_Registrar._refine_with_outline`) fixes it; it needs no texture
+  (the paper's "coloured ICP where geometry is weak" does).
 - At the anchor frame the pose comes from the mesh stage (the mesh was built there); ICP only
   scores it.
 - From the anchor we track forwards and backwards (eq. 8), each frame starting from a
   constant-velocity prediction of the previous two poses.
 - When tracking fails (ICP fitness below ``min_fitness`` or rmse above ``max_rmse``) the
-  frame is re-registered globally: FPFH features + RANSAC (Open3D) against the whole model,
-  refined by ICP; the best result (near-ties: the one closest to the prediction) is kept, and the frame is listed in
-  ``TrackResult.reregistered``.
+  frame is re-registered globally: FPFH features (Open3D) + a seeded RANSAC against the whole
+  model, refined by ICP; among the candidates within ``pick_margin`` of the best fitness the one
+  closest to the prediction is kept (a symmetric object fits several poses), and the frame is
+  listed in ``TrackResult.reregistered``. Results are repeatable run to run.
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
@@ -48,13 +54,20 @@ class TrackConfig:
     corr_fine: float = 0.008  #: ICP correspondence distance, second pass; fitness and rmse are measured with it
     icp_iterations: int = 20  #: most iterations per ICP pass
     icp_relative: float = 1e-4  #: an ICP pass stops when fitness and rmse change by less than this (relative)
-    render_passes: int = 3  #: centroid + point-to-plane passes against the model rendered at the current pose
+    render_passes: int = 1  #: centroid + point-to-plane passes against the model rendered at the current pose (then the outline refinement)
     degenerate_ratio: float = 0.05  #: a direction is blind to point-to-plane ICP below this share of normal support
     min_fitness: float = 0.6  #: below this fraction of explained observed points, re-register globally
     max_rmse: float = 0.005  #: above this inlier rmse, re-register globally
     min_observed: int = 30  #: fewer valid masked depth pixels than this: the object counts as unseen
+    silhouette_weight: float = 0.3  #: weight of the mask-outline term against the depth term in the last refinement (0: off)
+    silhouette_iterations: int = 2  #: renderings of that refinement (each pairs points and finds the outline anew)
+    silhouette_steps: int = 3  #: most Gauss-Newton steps per rendering
+    silhouette_huber_px: float = 1.5  #: outline residuals beyond this many pixels count linearly (mask noise)
+    silhouette_max_px: float = 12.0  #: outline points farther than this from the observed outline are ignored
+    silhouette_rays: int = 12000  #: most rays per outline rendering (the pixel box is strided down to this)
     fpfh_voxel_fraction: float = 0.03  #: FPFH down-sampling voxel, fraction of the mesh diagonal (0.05+ confuses box faces)
     ransac_iterations: int = 50000  #: RANSAC trials of the global registration
+    pick_margin: float = 0.05  #: after a re-registration, candidates this close to the best fitness go to the one nearest the prediction
     seed: int = 0  #: seeds the surface sampling and RANSAC (results are repeatable)
 
 
@@ -115,9 +128,19 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
     rmse = np.full(T, np.inf)
     rereg: list[int] = []
     poses[anchor] = np.asarray(pose_anchor, np.float64)
+    # Tracked poses are what the full refinement converges to; where the mesh is not exact, its outline
+    # and its depth disagree a little (a few degrees on a thin bracket), the same in every frame.
+    # That disagreement, measured at the anchor, is taken out of every tracked pose: a static
+    # object then stays where the depth puts it instead of jumping by it after the anchor.
+    bias = np.eye(4)
     obs = reg.observe(seq, camera, masks, anchor)
     if obs is not None:
-        _, fitness[anchor], rmse[anchor] = reg.icp(obs, camera.world_to_camera[anchor] @ poses[anchor], refine=False)
+        E = camera.world_to_camera[anchor]
+        _, fitness[anchor], rmse[anchor] = reg.icp(obs, E @ poses[anchor], refine=False)
+        if config.silhouette_weight > 0:
+            T_full = reg.icp(obs, E @ poses[anchor])[0]
+            bias = invert_se3(T_full) @ reg.icp(obs, E @ poses[anchor], outline=False)[0]
+            poses[anchor] = invert_se3(E) @ T_full
     order = [range(anchor + 1, T), range(anchor - 1, -1, -1)]
     frames = progress([t for r in order for t in r], "tracking", total=T - 1)
     history = {+1: [anchor], -1: [anchor]}
@@ -141,7 +164,7 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
             for start in (E @ prev, reg.global_registration(obs)):
                 if start is not None:
                     candidates.append(reg.icp(obs, start))
-            T_cam, fit, err = _pick(candidates, E @ guess)
+            T_cam, fit, err = _pick(candidates, E @ guess, config.pick_margin)
         poses[t] = invert_se3(E) @ T_cam
         _orthonormalize(poses[t])
         fitness[t], rmse[t] = fit, err
@@ -149,14 +172,18 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
             history[step] = [t]
         else:
             past.append(t)
+    poses = poses @ bias
+    poses[anchor] = np.asarray(pose_anchor, np.float64)
     return TrackResult(poses, fitness, rmse, sorted(rereg))  # backward frames were appended after forward ones
 
 
-def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """The best-fitting (pose, fitness, rmse); near-ties go to the pose closest to the prediction,
-    because symmetric objects fit equally well in several poses and motion is smooth."""
+def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray, margin: float
+          ) -> tuple[np.ndarray, float, float]:
+    """The best-fitting (pose, fitness, rmse); candidates within ``margin`` of the best fitness go to the
+    pose closest to the prediction, because symmetric objects fit (almost) equally well in several
+    poses, the mesh is only approximate, and motion is smooth."""
     best_fit = max(c[1] for c in candidates)
-    close = [c for c in candidates if c[1] >= best_fit - 0.02]
+    close = [c for c in candidates if c[1] >= best_fit - margin]
 
     def turn(c):
         cos = (np.trace(c[0][:3, :3].T @ guess[:3, :3]) - 1) / 2
@@ -203,6 +230,14 @@ def _keep_prediction_where_blind(T_new: np.ndarray, T_pred: np.ndarray, points: 
     kept[:3, :3] = R
     kept[:3, 3] = xi[3:] + c - R @ c
     return kept @ T_pred, True
+
+
+def _bilinear(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``image`` sampled at fractional (rows, cols), inside ``0 .. shape - 1``."""
+    r0, c0 = np.floor(rows).astype(int), np.floor(cols).astype(int)
+    a, b = rows - r0, cols - c0
+    return ((1 - a) * ((1 - b) * image[r0, c0] + b * image[r0, c0 + 1])
+            + a * ((1 - b) * image[r0 + 1, c0] + b * image[r0 + 1, c0 + 1]))
 
 
 def _orthonormalize(pose: np.ndarray) -> None:
@@ -261,6 +296,25 @@ class _Registrar:
         cloud = self.o3d.geometry.PointCloud(self.o3d.utility.Vector3dVector(pts))
         return _Observation(cloud, camera.K[t], stride, box, is_eroded, depth, masks[t].astype(bool))
 
+    def _cast(self, T_cam: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray):
+        """Ray-cast the model posed at ``T_cam`` through pixels (rows, cols), (N,) each.
+
+        Returns object-frame hit points (N, 3) and normals (N, 3), camera depth (N,) and
+        whether each ray hit (N,) bool.
+        """
+        o3d = self.o3d
+        d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones(rows.size)], axis=1)
+        cam_to_obj = invert_se3(T_cam)
+        d_obj = d_cam @ cam_to_obj[:3, :3].T
+        origin = np.broadcast_to(cam_to_obj[:3, 3], d_obj.shape)
+        hit = self.raycaster.cast_rays(o3d.core.Tensor(np.concatenate([origin, d_obj], 1).astype(np.float32)))
+        t_hit = hit["t_hit"].numpy().astype(np.float64)
+        ok = np.isfinite(t_hit)
+        t_hit[~ok] = 0.0
+        points = origin + t_hit[:, None] * d_obj
+        # directions have unit camera-Z, so t is the depth
+        return points, hit["primitive_normals"].numpy().astype(np.float64), t_hit, ok
+
     def _rendered(self, T_cam: np.ndarray, obs: _Observation):
         """Model surface points (object frame, with normals) seen through the observation's pixel grid from ``T_cam``.
 
@@ -270,25 +324,16 @@ class _Registrar:
         o3d = self.o3d
         (r0, c0), (r1, c1) = obs.box
         rows, cols = np.mgrid[r0:r1 + 1:obs.stride, c0:c1 + 1:obs.stride]
-        K = obs.K
-        d_cam = np.stack([(cols.ravel() - K[0, 2]) / K[0, 0], (rows.ravel() - K[1, 2]) / K[1, 1],
-                          np.ones(rows.size)], axis=1)
-        cam_to_obj = invert_se3(T_cam)
-        d_obj = d_cam @ cam_to_obj[:3, :3].T
-        origin = np.broadcast_to(cam_to_obj[:3, 3], d_obj.shape)
-        hit = self.raycaster.cast_rays(o3d.core.Tensor(np.concatenate([origin, d_obj], 1).astype(np.float32)))
-        t_hit = hit["t_hit"].numpy()
-        ok = np.isfinite(t_hit)
+        points, normals, z, ok = self._cast(T_cam, obs.K, rows.ravel(), cols.ravel())
         # drop model pixels hidden behind something nearer (another object): the observation lacks them too
-        z = (d_cam[:, 2] * t_hit)  # directions have unit camera-Z, so t is the depth
         seen_depth = obs.depth[rows.ravel(), cols.ravel()]
         ok &= ~((seen_depth > 0) & (seen_depth < z - self.config.corr_fine) & ~obs.mask[rows.ravel(), cols.ravel()])
         if obs.eroded:  # shrink the rendered outline as the observed one was, or edges stop pinning the pose
             r = int(np.ceil(self.config.mask_erosion_px / obs.stride))
             grid = ok.reshape(rows.shape).astype(np.uint8)
             ok = self.cv2.erode(grid, np.ones((2 * r + 1,) * 2, np.uint8), borderValue=0).ravel() > 0
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(origin[ok] + t_hit[ok, None] * d_obj[ok]))
-        cloud.normals = o3d.utility.Vector3dVector(hit["primitive_normals"].numpy()[ok].astype(np.float64))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok]))
+        cloud.normals = o3d.utility.Vector3dVector(normals[ok])
         return cloud
 
     def _model(self, T_cam: np.ndarray | None):
@@ -303,7 +348,8 @@ class _Registrar:
         cloud.normals = self.o3d.utility.Vector3dVector(nrm)
         return cloud
 
-    def icp(self, obs: _Observation, T_cam: np.ndarray, *, refine: bool = True) -> tuple[np.ndarray, float, float]:
+    def icp(self, obs: _Observation, T_cam: np.ndarray, *, refine: bool = True, outline: bool = True
+            ) -> tuple[np.ndarray, float, float]:
         """Register the observation to the model from ``T_cam`` (object-to-camera, (4, 4)).
 
         A coarse point-to-plane pass on the camera-facing samples; then ``render_passes`` times:
@@ -313,7 +359,8 @@ class _Registrar:
         it would also carry the mesh's shape error), and refine point-to-plane.
 
         Returns the refined pose, and the fitness and inlier rmse against the rendered model at
-        ``corr_fine``. With ``refine=False`` the pose is only scored.
+        ``corr_fine``. With ``refine=False`` the pose is only scored; with ``outline=False`` the
+        outline refinement (:meth:`_refine_with_outline`) is left out.
         """
         reg = self.o3d.pipelines.registration
         cfg = self.config
@@ -348,6 +395,8 @@ class _Registrar:
                 moved = np.linalg.norm(T_cam[:3, 3] - T_pass[:3, 3])
                 if (not len(blind) and not blind6) or moved < 0.1 * cfg.corr_fine:  # nothing left to fix
                     break
+            if outline and cfg.silhouette_weight > 0:
+                T_cam = self._refine_with_outline(obs, T_cam)
         target = self._rendered(T_cam, obs)
         if len(target.points) == 0:
             return T_cam, 0.0, np.inf
@@ -355,36 +404,215 @@ class _Registrar:
         rmse = score.inlier_rmse if score.fitness > 0 else np.inf
         return T_cam, float(score.fitness), float(rmse)
 
+    def _refine_with_outline(self, obs: _Observation, T_cam: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on the depth (point-to-plane) and the mask outline together, from ``T_cam``.
+
+        Point-to-plane ICP cannot see a flat face turn in its own plane (a book or a tray seen
+        from above): the fine passes keep the prediction there, and a wrong velocity drifts.
+        The mask's outline does see it. Each of ``silhouette_iterations`` renderings takes the
+        outline pixels of the model's silhouette that nothing nearer hides, and pairs each
+        observed point with the nearest visible rendered one within ``corr_fine``; then up to
+        ``silhouette_steps`` Gauss-Newton steps move the pose so that the pairs meet
+        point-to-plane and the outline points lie on the observed outline (residual: the
+        observed mask's signed distance where they project, in pixels scaled to metres at
+        their depth). Both terms are averaged over their points and added with
+        ``silhouette_weight``; motions that neither term sees (the spin of a can) are damped
+        to zero, so they keep the pose they came with.
+        """
+        from scipy.spatial import cKDTree
+        from scipy.spatial.transform import Rotation
+
+        cfg, cv2, K = self.config, self.cv2, obs.K
+        H, W = obs.mask.shape
+        (r0, c0), (r1, c1) = obs.box
+        # the observed mask's signed distance (px, > 0 outside) and the nearest depth of anything else within 2 px
+        pad = int(np.ceil(cfg.silhouette_max_px)) + 2
+        lo = np.maximum(np.array([r0, c0]) - pad, 0)
+        hi = np.minimum(np.array([r1, c1]) + pad, [H - 1, W - 1])
+        m = obs.mask[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1].astype(np.uint8)
+        sdf = (cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+               - cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+        grad_r, grad_c = np.gradient(sdf)
+        d = obs.depth[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+        other = np.where((m == 0) & (d > 0), d, 1e6).astype(np.float32)
+        nearer = cv2.erode(other, np.ones((5, 5), np.uint8))
+        area = (r1 - r0 + 1) * (c1 - c0 + 1)
+        step = max(1, int(np.ceil(np.sqrt(area / cfg.silhouette_rays))))
+        grid_r, grid_c = np.mgrid[r0:r1 + 1:step, c0:c1 + 1:step]
+        shape = grid_r.shape
+        rows, cols = grid_r.ravel(), grid_c.ravel()
+        border = np.zeros(shape, bool)
+        border[1:-1, 1:-1] = True  # silhouette pixels on the box's edge are the box's, not the object's
+        border = border.ravel() & (rows > 0) & (cols > 0) & (rows < H - 1) & (cols < W - 1)
+        # an outline pixel of the silhouette sits ~1 px inside the outline (the sdf of a mask's edge pixel
+        # is -1), and the strided grid puts it (step - 1) / 2 px deeper on average
+        target = -(1.0 + (step - 1) / 2.0)
+        seen = obs.depth[rows, cols]
+        inside = obs.mask[rows, cols]
+        nearer = nearer[rows - lo[0], cols - lo[1]]
+        observed = np.asarray(obs.cloud.points)
+        centre = observed.mean(axis=0)  # turns are about the observed points' centre
+        scale = 0.5 * self.diag  # a rotation in radians times this is a motion in metres
+        T_cam = T_cam.copy()
+        for _ in range(cfg.silhouette_iterations):
+            pts, nrm, z, hit = self._cast(T_cam, K, rows, cols)
+            grid = hit.reshape(shape).astype(np.uint8)
+            edge = hit & border & (cv2.erode(grid, np.ones((3, 3), np.uint8), borderValue=0).ravel() == 0)
+            edge &= nearer > z - 2 * cfg.corr_fine
+            visible = hit & ~((seen > 0) & (seen < z - cfg.corr_fine) & ~inside)
+            if visible.sum() < cfg.min_observed:
+                break
+            # pairs for the depth term: each observed point and the nearest visible rendered one (object frame)
+            dist, idx = cKDTree(transform(pts[visible], T_cam)).query(observed, distance_upper_bound=cfg.corr_fine)
+            ok = np.isfinite(dist)
+            q_obj, n_obj, p = pts[visible][idx[ok]], nrm[visible][idx[ok]], observed[ok]
+            X_obj = pts[edge]
+            # Gauss-Newton with these pairs and outline points held (the sdf is looked up again each step)
+            steps = 0
+            while steps < cfg.silhouette_steps:
+                steps += 1
+                R = T_cam[:3, :3]
+                q, n = transform(q_obj, T_cam), n_obj @ R.T
+                J_d = np.concatenate([np.cross(q - centre, n) / scale, n], axis=1)
+                r_d = np.einsum("ij,ij->i", n, q - p)
+                Hm = J_d.T @ J_d / max(len(J_d), 1)
+                g = J_d.T @ r_d / max(len(J_d), 1)
+                J_s, r_s, w = self._outline_terms(transform(X_obj, T_cam), K, centre, lo, sdf, grad_r, grad_c, target)
+                if len(J_s):
+                    Hm = Hm + cfg.silhouette_weight * (J_s.T * w) @ J_s / len(J_s)
+                    g = g + cfg.silhouette_weight * (J_s.T * w) @ r_s / len(J_s)
+                damping = 1e-3 * np.linalg.eigvalsh(Hm).max()
+                if not damping > 0:  # nothing paired up: the pose is too far off for this refinement
+                    return T_cam
+                delta = -np.linalg.solve(Hm + damping * np.eye(6), g)
+                dR = Rotation.from_rotvec(delta[:3] / scale).as_matrix()
+                T_cam[:3, :3] = dR @ R
+                T_cam[:3, 3] = dR @ (T_cam[:3, 3] - centre) + centre + delta[3:]
+                if np.linalg.norm(delta) < 0.01 * cfg.corr_fine:  # moved (at the object's size) well under the noise
+                    break
+            if steps == 1:  # converged at once: a new rendering would find the same pairs
+                break
+        return T_cam
+
+    def _outline_terms(self, X: np.ndarray, K: np.ndarray, centre: np.ndarray, lo: np.ndarray, sdf: np.ndarray,
+                       grad_r: np.ndarray, grad_c: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Jacobians (M, 6), residuals (M,) metres and Huber weights (M,) of outline points X (camera frame).
+
+        Jacobians are of the motion (turn about ``centre`` in radians times half the model's
+        diagonal, shift in metres) applied in the camera frame, as in the depth term.
+        The residual is the observed mask's signed distance where a point projects, minus what an
+        outline pixel reads when aligned (``target``), in pixels scaled to metres at the point's depth.
+        ``sdf`` and its gradients cover the pixels from ``lo`` (row, col) on.
+        """
+        cfg = self.config
+        Z = X[:, 2]
+        u = K[0, 0] * X[:, 0] / Z + K[0, 2] - lo[1]
+        v = K[1, 1] * X[:, 1] / Z + K[1, 2] - lo[0]
+        keep = (Z > 0) & (u >= 0) & (v >= 0) & (u < sdf.shape[1] - 1) & (v < sdf.shape[0] - 1)
+        X, Z, u, v = X[keep], Z[keep], u[keep], v[keep]
+        r_px = _bilinear(sdf, v, u) - target
+        keep = np.abs(r_px) < cfg.silhouette_max_px
+        if keep.sum() < cfg.min_observed:
+            return np.zeros((0, 6)), np.zeros(0), np.zeros(0)
+        X, Z, u, v, r_px = X[keep], Z[keep], u[keep], v[keep], r_px[keep]
+        gr, gc = _bilinear(grad_r, v, u), _bilinear(grad_c, v, u)
+        f = 0.5 * (K[0, 0] + K[1, 1])
+        # d r / d X (metres per metre): the sdf gradient through the pinhole projection
+        A = (Z / f)[:, None] * np.stack([gc * K[0, 0] / Z, gr * K[1, 1] / Z,
+                                         -(gc * K[0, 0] * X[:, 0] + gr * K[1, 1] * X[:, 1]) / Z ** 2], axis=1)
+        J = np.concatenate([np.cross(X - centre, A) / (0.5 * self.diag), A], axis=1)
+        w = np.minimum(1.0, cfg.silhouette_huber_px / np.maximum(np.abs(r_px), 1e-9))
+        return J, r_px * Z / f, w
+
     def global_registration(self, obs) -> np.ndarray | None:
-        """FPFH + RANSAC of the observation against the whole model; object-to-camera (4, 4) or None."""
+        """FPFH + RANSAC of the observation against the whole model; object-to-camera (4, 4) or None.
+
+        Open3D computes the features; the RANSAC is ours (:func:`_ransac_rigid`), seeded and
+        single-threaded: Open3D's threads race for the best hypothesis, so the same frame gave
+        different poses from run to run.
+        """
+        from scipy.spatial import cKDTree
+
         o3d = self.o3d
         voxel = max(self.config.fpfh_voxel_fraction * self.diag, 1e-3)
-        o3d.utility.random.seed(self.config.seed)
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # no prints from a library
-            return self._ransac(obs, voxel)
-
-    def _ransac(self, obs, voxel: float) -> np.ndarray | None:
-        o3d = self.o3d
-        reg = o3d.pipelines.registration
         if self._fpfh_model is None:
             model = self._model(None).voxel_down_sample(voxel)
-            self._fpfh_model = (model, self._features(model, voxel))
-        model, model_f = self._fpfh_model
+            self._fpfh_model = (np.asarray(model.points), self._features(model, voxel))
+        model_points, model_f = self._fpfh_model
         src = obs.cloud.voxel_down_sample(voxel)
         if len(src.points) < 10:
             return None
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
         src.orient_normals_towards_camera_location(np.zeros(3))
-        result = reg.registration_ransac_based_on_feature_matching(
-            src, model, self._features(src, voxel), model_f, True, 1.5 * voxel,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-            reg.RANSACConvergenceCriteria(self.config.ransac_iterations, 0.999),
-        )
-        if result.fitness == 0:
-            return None
-        return invert_se3(np.asarray(result.transformation))
+        src_points, src_f = np.asarray(src.points), self._features(src, voxel)
+        # each observed point's nearest model feature; a mutual-match filter leaves too few on small objects
+        forward = cKDTree(model_f).query(src_f)[1]
+        cam_to_obj = _ransac_rigid(src_points, model_points[forward], 1.5 * voxel,
+                                   self.config.ransac_iterations, self.config.seed)
+        return None if cam_to_obj is None else invert_se3(cam_to_obj)
 
-    def _features(self, cloud, voxel: float):
-        return self.o3d.pipelines.registration.compute_fpfh_feature(
+    def _features(self, cloud, voxel: float) -> np.ndarray:
+        """(N, 33) FPFH descriptors of a cloud with normals."""
+        feature = self.o3d.pipelines.registration.compute_fpfh_feature(
             cloud, self.o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        return np.asarray(feature.data).T
+
+
+def _kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms taking points P (..., N, 3) onto Q (..., N, 3) in least squares."""
+    p0, q0 = P.mean(axis=-2, keepdims=True), Q.mean(axis=-2, keepdims=True)
+    u, _, vt = np.linalg.svd(np.swapaxes(P - p0, -1, -2) @ (Q - q0))
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    u[..., :, 2] *= d[..., None]  # a reflection is no rigid motion
+    R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
+    T = np.zeros(P.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = q0[..., 0, :] - np.einsum("...ij,...j->...i", R, p0[..., 0, :])
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def _ransac_rigid(P: np.ndarray, Q: np.ndarray, distance: float, iterations: int, seed: int,
+                  confidence: float = 0.999, batch: int = 2000) -> np.ndarray | None:
+    """RANSAC over putative matches P[i] <-> Q[i] ((N, 3) each): the (4, 4) transform P -> Q with most inliers.
+
+    Triplets are drawn with a seeded generator, in batches; a triplet whose side lengths differ by
+    more than 10 % between the two clouds is skipped (Open3D's edge-length check), so are
+    hypotheses that do not fit their own triplet within ``distance`` (m). Stops when ``confidence``
+    says no better hypothesis is left (as Open3D), at most after ``iterations``; the winner is
+    refitted to all its inliers. None when no triplet passes.
+    """
+    n = len(P)
+    if n < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    best, best_count, done, needed = None, 0, 0, iterations
+    while done < needed:
+        k = min(batch, needed - done)
+        done += k
+        idx = rng.integers(0, n, (k, 3))
+        p, q = P[idx], Q[idx]
+        ok = np.ones(k, bool)
+        for a, b in ((0, 1), (1, 2), (0, 2)):
+            lp, lq = np.linalg.norm(p[:, a] - p[:, b], axis=1), np.linalg.norm(q[:, a] - q[:, b], axis=1)
+            ok &= (lp > 0.9 * lq) & (lq > 0.9 * lp) & (lp > 0)
+        if not ok.any():
+            continue
+        T = _kabsch(p[ok], q[ok])
+        own = np.einsum("kij,kmj->kmi", T[:, :3, :3], p[ok]) + T[:, None, :3, 3]
+        T = T[(np.linalg.norm(own - q[ok], axis=2) < distance).all(axis=1)]
+        if not len(T):
+            continue
+        moved = np.einsum("kij,nj->kni", T[:, :3, :3], P) + T[:, None, :3, 3]
+        counts = (np.linalg.norm(moved - Q, axis=2) < distance).sum(axis=1)
+        top = int(np.argmax(counts))
+        if counts[top] > best_count:
+            best, best_count = T[top], int(counts[top])
+            w = best_count / n
+            if w >= 1.0:
+                break
+            needed = min(iterations, int(np.ceil(np.log(1 - confidence) / min(np.log1p(-w ** 3), -1e-12))))
+    if best is None:
+        return None
+    inliers = np.linalg.norm(P @ best[:3, :3].T + best[:3, 3] - Q, axis=1) < distance
+    return _kabsch(P[inliers], Q[inliers]) if inliers.sum() >= 3 else best
