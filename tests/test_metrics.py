@@ -157,8 +157,11 @@ def test_rotation_error_since_frame_0():
     poses[1:] = poses[1:] @ R  # turned 10 deg about its centre from frame 1 on
     pred = gt.with_instances([dataclasses.replace(gt.instances[0], poses=poses)])
     m = evaluate(gt, pred)
-    assert m["rot_err_deg"] == pytest.approx(10.0 * (T_FRAMES - 1) / T_FRAMES, abs=1e-6)
+    assert m["rot_err_deg"] == pytest.approx(10.0, abs=1e-6)  # median over frames: most frames are 10 deg off
     assert m["trans_err_cm"] == pytest.approx(0.0, abs=0.05)
+    poses[1:-1] = gt.instances[0].poses[1:-1]  # only the last frame off: the median ignores it
+    m = evaluate(gt, gt.with_instances([dataclasses.replace(gt.instances[0], poses=poses)]))
+    assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_rotationally_symmetric_objects_are_left_out_of_rotation_error():

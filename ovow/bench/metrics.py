@@ -23,7 +23,9 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
   depend on the canonical frame a reconstructed mesh was built in; objects with a
   continuous rotational symmetry are left out (:func:`ovow.bench.shapes.symmetry_axis`,
   or ``gt.meta["symmetric"]``, a list of labels). ``trans_err_cm``: per frame, the
-  distance between the predicted and true mesh centroids. Means over frames and objects.
+  distance between the predicted and true mesh centroids. Per object the median over
+  frames (issue 6: "median over frames"; a short flip or a lost frame does not dominate),
+  then the mean over objects.
 - ``vertex_err_cm`` / ``vertex_err_p90_cm``: for deformable ground-truth objects, per
   frame, the distance of each true vertex to its predicted position (same vertex count
   and a deformable prediction) or to the predicted surface (otherwise); mean and 90th
@@ -343,8 +345,8 @@ def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig) -> dict[st
         if g.inst.label not in symmetric:
             Rg = g.inst.poses[:, :3, :3] @ g.inst.poses[0, :3, :3].T
             Rp = p.inst.poses[:, :3, :3] @ p.inst.poses[0, :3, :3].T
-            rot.append(_rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2)))
-        trans.append([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)])
+            rot.append(np.median(_rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2))))
+        trans.append(np.median([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)]))
     return {
         "rot_err_deg": float(np.mean(rot)) if rot else float("nan"),
         "trans_err_cm": float(np.mean(trans) * 100.0),
