@@ -3,7 +3,8 @@
 A ball template of ~5k vertices is squashed and slid over ``--frames`` frames, rendered to
 depth by Open3D ray casting at 256 x 256, and tracked with :func:`ovow.recon.deform.track_deformable`
 from frame 0. Prints the median seconds per tracked frame over ``--runs`` runs and the
-median per-vertex error against the ground truth.
+median per-vertex error against the ground truth; also the CPU seconds per frame, which the
+load of a shared machine does not change.
 
     python benchmarks/bench_deform.py [--frames 12] [--runs 3] [--threads 2]
 """
@@ -11,6 +12,7 @@ median per-vertex error against the ground truth.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -70,16 +72,21 @@ def main() -> None:
     seq, camera, masks, gt, faces = _sequence(args.frames)
     centre = gt[0].mean(axis=0)
     template = Mesh(gt[0] - centre, faces)
-    times, errors = [], []
+    times, cpu, errors = [], [], []
     for _ in range(args.runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = track_deformable(seq, camera, masks, template, 0, make_pose(t=centre), support=Ground())
         times.append((time.perf_counter() - t0) / (args.frames - 1))
+        cpu.append((time.process_time() - c0) / (args.frames - 1))
         world = np.einsum("tij,tvj->tvi", res.poses[:, :3, :3], res.vertices) + res.poses[:, None, :3, 3]
         errors.append(float(np.median(np.linalg.norm(world - gt, axis=2))))
     print(f"template: {len(template.vertices)} vertices, {args.frames} frames at {SIZE}x{SIZE}, "
           f"{args.threads} torch thread(s), {args.runs} runs")
     print(f"seconds per frame: median {np.median(times):.3f} (runs: {', '.join(f'{t:.3f}' for t in times)})")
+    # CPU seconds do not depend on what else runs on the machine: on a single thread they are the
+    # seconds per frame on an idle core (the tracker runs torch single-threaded)
+    print(f"CPU seconds per frame: median {np.median(cpu):.3f} (runs: {', '.join(f'{t:.3f}' for t in cpu)}); "
+          f"load average {os.getloadavg()[0]:.1f}")
     print(f"per-vertex error: median {np.median(errors) * 100:.2f} cm")
 
 

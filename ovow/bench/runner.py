@@ -86,13 +86,14 @@ class Suite:
 
 
 #: the default suites: OVOW-3D-Scene-Bench (120 static), OVOW-4D-Scene-Bench (120 rigid),
-#: the deformable validation kind (issue 7), and 10 small scenes for development
+#: the deformable suite of issue 7 (10 scenes: static objects, a soft one and its rigid pusher),
+#: and 10 small scenes for development
 _LAYOUTS = ("spread", "touching", "stacked", "clutter")
 SUITES: dict[str, Suite] = {
     "quick": Suite("quick", 10, ("static", "rigid"), n_frames=16, size=128),
     "3d": Suite("3d", 120, ("static",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
     "4d": Suite("4d", 120, ("rigid",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
-    "deformable": Suite("deformable", 30, ("deformable",), n_frames=108, size=512),
+    "deformable": Suite("deformable", 10, ("deformable",), n_frames=108, size=512),
 }
 
 

@@ -8,8 +8,14 @@ is what the class means physically:
   pose puts it on (almost) every tracked frame. Measuring the *surface* rather than the
   pose's angle matters: a ball or a can "turns" freely about its axis under ICP without
   anything visible moving;
-- **deformable**: the object moves but the rigid fit does not explain its points: the
-  tracker's residual stays above ``tau_rmse`` on a large share of the tracked frames;
+- **deformable**: the rigid fit of the mesh does not explain the observations on a lasting
+  share of frames, measured both ways (:func:`rigid_fit_residual`: observed points off the
+  posed mesh, and the camera seeing past where the posed mesh should be), as a rise above
+  the best-fitting frame (:func:`shape_changes`). A rigid object whose single-view mesh meets
+  sides it was not built from also fits worse, so the thresholds are loose where it turns
+  or the view changes, and tight on frames that show what the anchor frame showed (a
+  sponge compressed or a ball squashed in place). Without that evidence the tracker's
+  residual decides: above ``tau_rmse`` on a large share of the tracked frames;
 - **rigid**: otherwise.
 
 Robust statistics (a percentile, not the maximum) keep one bad registration from
@@ -48,6 +54,17 @@ class MotionConfig:
     #: rise of the share of the posed mesh's pixels seen through that means deformation (rigid movers
     #: with a single-view mesh reach ~0.15, a bending slab ~0.45, a compressed sponge only ~0.1)
     tau_free_space: float = 0.25
+    #: deg; frames whose camera direction (world, from the object's centre) is within this of the anchor's,
+    #: on an object not turned since the anchor, show no side the anchor did not, so a single-view mesh
+    #: cannot explain a rise of the residual there
+    still_view_deg: float = 8.0
+    #: rise of the free-space share on such still-view frames that means deformation: rigid objects
+    #: stay within ~0.03 there (mask edges), a compressed sponge reaches ~0.14, a squashed ball ~0.07
+    tau_free_space_still: float = 0.05
+    #: m, and as a fraction of the size (the larger counts): rise of the rigid-fit residual on
+    #: still-view frames that means deformation (rigid ~0.1 cm there, a squashed ball ~0.6 cm)
+    tau_shape_still: float = 0.003
+    tau_shape_still_rel: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -83,7 +100,8 @@ def measure_motion(
     extent : metres, the object's size (bounding-box diagonal); scales the translation threshold
     vertices : (V, 3) object-frame mesh vertices; when given, "moving" means the posed surface
         moves (symmetric objects spinning in place count as static); else pose translation/rotation
-    shape_residual : ((T,), (T,)), :func:`rigid_fit_residual` (distance, free space); when given, an object whose rigid fit
+    shape_residual : :func:`rigid_fit_residual` (distance (T,), free space (T,), view (T, 3)); the view may be
+        left out (then every frame counts as a new view); when given, an object whose rigid fit
         degrades on a lasting share of frames (:func:`shape_changes`) is deformable even if its pose
         stays put (a ball squashed in place); else the tracker's rmse decides (``tau_rmse``)
 
@@ -115,8 +133,17 @@ def measure_motion(
     else:
         moving = translation > tau_t or rotation > config.tau_rotation_deg
     if shape_residual is not None:
-        distance, free_space = (np.asarray(x, np.float64) for x in shape_residual)
-        deforming = shape_changes(distance, free_space, anchor, extent, config)
+        distance, free_space, *view = (np.asarray(x, np.float64) for x in shape_residual)
+        still = None
+        if view and vertices is not None and len(vertices) >= 4:
+            # frames that show the sides the anchor showed: seen from the anchor's direction, and not turned
+            # (a turn that maps the surface onto itself, a ball or a can spun by ICP, shows nothing new)
+            cos = np.clip(view[0] @ view[0][anchor], -1.0, 1.0)
+            turn = invert_se3(poses[anchor]) @ poses
+            turn[:, :3, 3] = 0.0
+            shifts = _surface_shifts(np.asarray(vertices, np.float64), turn)
+            still = (np.degrees(np.arccos(cos)) <= config.still_view_deg) & (shifts <= tau_t)
+        deforming = shape_changes(distance, free_space, anchor, extent, config, still=still)
         motion = Motion.DEFORMABLE if deforming else Motion.RIGID if moving else Motion.STATIC
     elif not moving:
         motion = Motion.STATIC
@@ -127,8 +154,8 @@ def measure_motion(
     return MotionEvidence(motion, translation, rotation, median_rmse, int(used.sum()))
 
 
-def _surface_shift(vertices: np.ndarray, rel: np.ndarray, config: MotionConfig) -> float:
-    """Robust distance (m) between the surface posed at each frame and at the anchor.
+def _surface_shifts(vertices: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """(N,) median distance (m) between the surface posed at each frame and at the anchor.
 
     rel : (N, 4, 4) anchor-to-frame motions in the object frame.
     """
@@ -136,8 +163,12 @@ def _surface_shift(vertices: np.ndarray, rel: np.ndarray, config: MotionConfig) 
 
     sample = vertices[np.random.default_rng(0).choice(len(vertices), min(400, len(vertices)), replace=False)]
     tree = cKDTree(vertices)
-    shifts = [np.median(tree.query(sample @ R.T + t)[0]) for R, t in zip(rel[:, :3, :3], rel[:, :3, 3])]
-    return float(np.percentile(shifts, config.percentile))
+    return np.array([np.median(tree.query(sample @ R.T + t)[0]) for R, t in zip(rel[:, :3, :3], rel[:, :3, 3])])
+
+
+def _surface_shift(vertices: np.ndarray, rel: np.ndarray, config: MotionConfig) -> float:
+    """Robust distance (m) between the surface posed at each frame and at the anchor (see :func:`_surface_shifts`)."""
+    return float(np.percentile(_surface_shifts(vertices, rel), config.percentile))
 
 
 def classify_motion(
@@ -156,7 +187,7 @@ def classify_motion(
 
 
 def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
-                       config: MotionConfig = MotionConfig()) -> tuple[np.ndarray, np.ndarray]:
+                       config: MotionConfig = MotionConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rigid fit's residual over time, both ways: data -> model distance and model -> data free space.
 
     This is the full rigid-fit residual, not the tracker's inlier rmse (which is truncated
@@ -177,6 +208,10 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     free_space : (T,) share of the pixels the posed mesh covers where the camera sees past it
         (outside the mask and farther than the mesh by ``free_space_margin``); occluders in front
         do not count. NaN where the object has fewer than 10 valid pixels.
+    view : (T, 3) unit direction from the object's posed centre to the camera, world frame: where it
+        stays near the anchor's and the object has not turned, the camera sees the same sides
+        as when the mesh was built (measured in the world, not the object frame: ICP may spin a
+        ball or a can about its axis without anything visible changing)
     """
     import open3d as o3d
 
@@ -188,6 +223,9 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     T = len(poses)
     distance, free = np.full(T, np.nan), np.full(T, np.nan)
     H, W = masks.shape[1:]
+    # unit direction from the posed mesh centre (the object frame's origin) to the camera centre
+    eye = np.stack([camera.camera_to_world(t)[:3, 3] - poses[t][:3, 3] for t in range(T)])
+    eye /= np.maximum(np.linalg.norm(eye, axis=1, keepdims=True), 1e-12)
     for t in range(T):
         if masks[t].sum() < 10:
             continue
@@ -219,23 +257,38 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
         z_obs = depth[vv.ravel(), uu.ravel()]
         past = (z_obs > z_model + config.free_space_margin) & ~masks[t][vv.ravel(), uu.ravel()]
         free[t] = float(past[hit].mean())
-    return distance, free
+    return distance, free, eye
 
 
 def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, extent: float,
-                  config: MotionConfig = MotionConfig()) -> bool:
+                  config: MotionConfig = MotionConfig(), *, still: np.ndarray | None = None) -> bool:
     """True when the rigid fit (:func:`rigid_fit_residual`) degrades from the anchor's on a lasting share of frames.
 
-    The anchor frame is where the mesh was built, so its residual is the mesh's own error.
+    The residual of the best-fitting frame other than the anchor (which fits the mesh built
+    from it best of all) is the mesh's own error; the rise above it is the evidence.
+    A rigid object's single-view mesh also degrades when sides the anchor did not see come
+    into view (it moves, or the camera orbits), which the loose thresholds allow for; on
+    ``still`` frames ((T,) bool: the object not turned since the anchor and seen from the
+    anchor's direction; see :func:`measure_motion`) nothing new is in view, and the tight
+    ``*_still`` thresholds apply: that is what catches a sponge compressed in place, whose
+    residual rises less than a turning box's.
     """
     seen = np.isfinite(distance) & np.isfinite(free_space)
     if not seen.any():
         return False
 
     def rise(x: np.ndarray) -> np.ndarray:
-        base = x[anchor] if seen[anchor] else float(np.min(x[seen]))
+        # the anchor frame fits its own mesh best; the tracked poses of the other frames may sit a
+        # constant fraction of a millimetre off it, so the best of those is the reference
+        others = seen.copy()
+        others[anchor] = False
+        base = float(np.min(x[others])) if others.any() else float(x[anchor])
         return x[seen] - base
 
     tau = max(config.tau_shape, config.tau_shape_rel * extent)
-    over = (rise(distance) > tau) | (rise(free_space) > config.tau_free_space)
+    d_rise, f_rise = rise(distance), rise(free_space)
+    over = (d_rise > tau) | (f_rise > config.tau_free_space)
+    if still is not None:
+        tau_still = max(config.tau_shape_still, config.tau_shape_still_rel * extent)
+        over |= np.asarray(still, bool)[seen] & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))
     return int(over.sum()) >= max(config.shape_min_frames, config.shape_share * seen.sum())

@@ -101,7 +101,9 @@ def build_setup(kind: str, rng: np.random.Generator, n_frames: int) -> Setup:
         tets = Delaunay(points).simplices
         body = (f'type="direct" cellcount="2 2 2" mass="{0.3 * r / 0.05:.4f}" point="{" ".join(f"{x:.6f}" for x in points.ravel())}" '
                 f'element="{" ".join(map(str, tets.ravel()))}"')
-        half = np.array([1.5 * r, 1.5 * r, 0.008])
+        # a bar along X, narrow in Y: the camera looks from -Y (compose.py), so the ball's
+        # sides stay in view under it (a square plate 3r wide hid the ball at 35 deg elevation)
+        half = np.array([1.5 * r, 0.35 * r, 0.008])
         top = 2 * r + 0.002
         track = _track(n_frames, [0, 0, top + 0.02 + half[2]], [0, 0, 0.6 * 2 * r + half[2]], 0.15, 0.55, back=0.7)
         plate = Part("plate", _box(2 * half), _poses(track), moving=True)

@@ -1,0 +1,90 @@
+"""Motion classification (issue 7): the rigid-fit residual over time, tighter where the view shows nothing new."""
+
+from __future__ import annotations
+
+import numpy as np
+from test_deform import _render, _squash  # the same ray-cast ball (tests/ is on sys.path under pytest)
+
+from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual, shape_changes
+from ovow.scene import Motion, make_pose
+
+SIZE = 120
+
+
+def _ball_video(n_frames: int, squash: float):
+    """A ball squashed in place by up to ``squash`` (0: rigid), a static camera, depth and masks."""
+    import trimesh
+
+    from ovow.io.sequence import ArraySequence
+    from ovow.scene import Camera
+    from ovow.synth.toy import look_at
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.06)
+    s = squash * np.clip(np.sin(np.linspace(0, np.pi, n_frames)) * 1.5, 0, 1)
+    gt = np.array([_squash(ball.vertices, si, 0.0) for si in s])
+    f = SIZE * 1.1
+    K = np.array([[f, 0, (SIZE - 1) / 2], [0, f, (SIZE - 1) / 2], [0, 0, 1.0]])
+    E = look_at([0.05, -0.35, 0.3], [0.0, 0, 0.05])
+    rendered = [_render(v, ball.faces, K, E) for v in gt]
+    seq = ArraySequence(np.zeros((n_frames, SIZE, SIZE, 3), np.uint8), np.array([d for d, _ in rendered]), K=K)
+    camera = Camera.static(K, n_frames, SIZE, SIZE, world_to_camera=E)
+    centre = gt[0].mean(axis=0)
+    return seq, camera, np.array([m for _, m in rendered]), gt[0] - centre, np.asarray(ball.faces), centre
+
+
+def test_ball_squashed_in_place_is_deformable_and_a_still_one_is_not():
+    # the rigid "tracker" keeps the anchor pose: the squash shows only in the residual, and it stays
+    # below the loose threshold for turning rigid objects (8 % of the size), so the still-view rule decides
+    for squash, expected in ((0.25, Motion.DEFORMABLE), (0.0, Motion.STATIC)):
+        seq, camera, masks, verts, faces, centre = _ball_video(12, squash)
+        poses = np.tile(make_pose(t=centre), (12, 1, 1))
+        residual = rigid_fit_residual(seq, camera, masks, verts, faces, poses)
+        assert len(residual) == 3 and residual[2].shape == (12, 3)
+        extent = float(np.linalg.norm(np.ptp(verts, axis=0)))
+        ev = measure_motion(poses, np.full(12, 0.001), extent=extent, vertices=verts, shape_residual=residual)
+        assert ev.motion == expected, (squash, residual[0], residual[1])
+        if squash:
+            # without the view evidence every frame may show a new side, and the loose thresholds miss it
+            loose = measure_motion(poses, np.full(12, 0.001), extent=extent, vertices=verts, shape_residual=residual[:2])
+            assert loose.motion == Motion.STATIC
+
+
+def test_still_frames_use_the_tight_thresholds_only():
+    T, extent = 12, 0.15
+    distance, free = np.full(T, 0.001), np.full(T, 0.01)
+    moderate = free.copy()
+    moderate[4:10] = 0.12  # above tau_free_space_still, below tau_free_space
+    still = np.ones(T, bool)
+    assert shape_changes(distance, moderate, 0, extent, still=still)
+    assert not shape_changes(distance, moderate, 0, extent, still=~still)
+    assert not shape_changes(distance, moderate, 0, extent)
+    # a rise on only two still frames is a glitch
+    blip = free.copy()
+    blip[4:6] = 0.12
+    assert not shape_changes(distance, blip, 0, extent, still=still)
+
+
+def test_anchor_frame_fitting_its_own_mesh_best_is_not_a_rise():
+    # the anchor fits the mesh it was built from; every other frame sits a constant bit worse
+    T = 20
+    distance = np.full(T, 0.0019)
+    free = np.full(T, 0.06)
+    distance[0], free[0] = 0.0011, 0.0
+    assert not shape_changes(distance, free, 0, 0.17, still=np.ones(T, bool))
+
+
+def test_a_spinning_ball_counts_as_still_but_a_turning_box_does_not():
+    import trimesh
+
+    T = 12
+    spin = np.stack([make_pose(R=trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3])
+                     for a in np.linspace(0, 2.0, T)])
+    distance = np.full(T, 0.001)
+    free = np.full(T, 0.0)
+    free[4:10] = 0.12
+    eye = np.tile([0.0, -0.8, 0.6], (T, 1))
+    for mesh, expected in ((trimesh.creation.icosphere(3, 0.05), Motion.DEFORMABLE),
+                           (trimesh.creation.box((0.12, 0.05, 0.05)), Motion.RIGID)):
+        ev = measure_motion(spin, np.full(T, 0.001), extent=0.1, vertices=np.asarray(mesh.vertices),
+                            shape_residual=(distance, free, eye), config=MotionConfig())
+        assert ev.motion == expected
