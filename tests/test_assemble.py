@@ -290,3 +290,14 @@ def test_lighting_turns_with_the_world():
     np.testing.assert_allclose(out.lighting.sun_direction, T[:3, :3] @ [0.0, -1.0, 0.0], atol=1e-12)
     assert out.lighting.environment.shape == env.shape
     assert out.ground.is_aligned
+
+
+def test_lifted_object_beside_a_neighbour_drops_to_the_ground():
+    """A corner over a touching neighbour's edge does not hold a lifted object up (perturbed case 32)."""
+    from ovow.synth import SynthConfig, compose
+
+    scene = compose(SynthConfig(seed=32, motion="static", layout="touching", n_frames=4, size=64))
+    label = "cone_4"
+    lifted = assemble(shift_z(scene, {label: 0.0194}))
+    inst = next(i for i in lifted.instances if i.label == label)
+    assert inst.world_vertices(0)[:, 2].min() < 0.003  # back on the ground, not resting on the neighbour's edge

@@ -213,14 +213,18 @@ def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: flo
     return float(gap[near].min())
 
 
-def clearance_below(points: np.ndarray, body: Body, min_normal_z: float) -> float:
+#: share of an object's points that must be over another's upward surface for that surface to stop its drop
+DROP_STOP_MIN_SHARE = 0.1
+
+
+def clearance_below(points: np.ndarray, body: Body, min_normal_z: float, min_share: float = DROP_STOP_MIN_SHARE) -> float:
     """Smallest vertical gap (m) from any of the world ``points`` (P, 3) down to the upward surface of ``body``.
 
     Unlike :func:`support_gap` there is no centre rule and no bottom set: this bounds how far
     an object may be lowered without passing into ``body`` (a slab bent over a block has its
     lowest points, and their centre, beside the block). Points more than the cloud spacing
     below ``body``'s surface are beside or under it, not above, and do not count; ``inf``
-    when no point is over ``body``.
+    when fewer than ``min_share`` of the points are over ``body``.
     """
     lo, hi = body.world_bounds()
     if (points[:, :2].min(axis=0) > hi[:2]).any() or (points[:, :2].max(axis=0) < lo[:2]).any():
@@ -237,7 +241,9 @@ def clearance_below(points: np.ndarray, body: Body, min_normal_z: float) -> floa
     h = q[:, 2] + body.dz - (n[:, 0] * (p[:, 0] - q[:, 0]) + n[:, 1] * (p[:, 1] - q[:, 1])) / n[:, 2]
     gap = p[:, 2] - h
     above = gap >= -body.cloud.spacing
-    return float(gap[above].min()) if above.any() else np.inf
+    if above.sum() < min_share * len(points):
+        return np.inf  # a corner over a neighbour's edge holds nothing up: it tips off (touching objects)
+    return float(gap[above].min())
 
 
 def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_asm: int, min_normal_z: float) -> list[Settled]:
