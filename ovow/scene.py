@@ -748,6 +748,12 @@ def invert_se3(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Geodesic angle (deg) of rotations (..., 3, 3); a float for one rotation."""
+    cos = (np.trace(np.asarray(R, dtype=np.float64), axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def make_pose(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
     """(4, 4) transform from a rotation (3, 3) and translation (3,)."""
     T = np.eye(4)

@@ -60,7 +60,7 @@ from ovow.bench.boxes import (
 )
 from ovow.bench.shapes import Solid, SurfaceSamples, chamfer_fscore, nearest_surface_distance, solid_iou, symmetry_axis
 from ovow.errors import OvowError
-from ovow.scene import Ground, Instance, Motion, Scene, invert_se3
+from ovow.scene import Ground, Instance, Motion, Scene, invert_se3, rotation_angle_deg
 
 #: key -> (unit, True when higher is better, short column title); the order of the table
 METRICS: dict[str, tuple[str, bool, str]] = {
@@ -181,12 +181,6 @@ class _Object:
 
     def surface(self, t: int) -> np.ndarray:
         return self.samples.points(self.inst.local_vertices(t), self.inst.poses[t])
-
-
-def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle (deg) of rotations (..., 3, 3)."""
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def _symmetric_labels(gt: Scene, objects: list[_Object], tol: float) -> set[str]:
@@ -345,7 +339,7 @@ def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig) -> dict[st
         if g.inst.label not in symmetric:
             Rg = g.inst.poses[:, :3, :3] @ g.inst.poses[0, :3, :3].T
             Rp = p.inst.poses[:, :3, :3] @ p.inst.poses[0, :3, :3].T
-            rot.append(np.median(_rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2))))
+            rot.append(np.median(rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2))))
         trans.append(np.median([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)]))
     return {
         "rot_err_deg": float(np.mean(rot)) if rot else float("nan"),

@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ovow.scene import Motion, Scene
+from ovow.scene import Motion, Scene, rotation_angle_deg
 
 #: most edge-pair cross products tried as separating axes (plain convex hulls of scans have thousands of edges)
 MAX_EDGE_AXES = 100_000
@@ -131,8 +131,7 @@ def rest_frames(poses: np.ndarray, config: HullFitConfig) -> np.ndarray:
         return np.ones(1, bool)
     step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     rel = np.einsum("tji,tjk->tik", poses[:-1, :3, :3], poses[1:, :3, :3])
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    still = (step < config.rest_translation) & (np.degrees(np.arccos(cos)) < config.rest_rotation_deg)
+    still = (step < config.rest_translation) & (rotation_angle_deg(rel) < config.rest_rotation_deg)
     before = np.concatenate([[True], still])
     after = np.concatenate([still, [True]])
     return before & after
@@ -172,10 +171,12 @@ def fit_hulls(scene: Scene, hulls: dict, config: HullFitConfig | None = None) ->
     A new dict; a fitted :class:`HullSet` lists in ``clipped_by`` the labels it was fitted against.
     Deformables are left as they are (a flex collides through its own surface).
     """
+    from ovow.export.collision import _hull_volume
+
     config = config or HullFitConfig()
     rigid = [inst for inst in scene.instances if inst.motion != Motion.DEFORMABLE and inst.label in hulls]
     current = {inst.label: [(np.asarray(v), np.asarray(f)) for v, f in hulls[inst.label].hulls] for inst in rigid}
-    volume0 = {label: [_volume(v, f) for v, f in hs] for label, hs in current.items()}
+    volume0 = {label: [_hull_volume(v, f) for v, f in hs] for label, hs in current.items()}
     rest = {inst.label: rest_frames(inst.poses, config) for inst in rigid}
     clipped: dict[str, set[str]] = {inst.label: set() for inst in rigid}
     for ia, a in enumerate(rigid):
@@ -191,7 +192,7 @@ def fit_hulls(scene: Scene, hulls: dict, config: HullFitConfig | None = None) ->
             continue
         kept = [
             h for h, v0 in zip(current[inst.label], volume0[inst.label])
-            if h is not None and _volume(*h) > config.min_volume_fraction * v0
+            if h is not None and _hull_volume(*h) > config.min_volume_fraction * v0
         ]
         if kept:  # an object is never left without collision geometry
             out[inst.label] = replace(hulls[inst.label], hulls=tuple(kept), clipped_by=tuple(sorted(clipped[inst.label])))
@@ -211,11 +212,6 @@ def _meshes_overlap(a, b, t: int, max_shared: float) -> bool:
     ma = manifold3d.Manifold(manifold3d.Mesh(wa.astype(np.float32), a.mesh.faces.astype(np.uint32)))
     mb = manifold3d.Manifold(manifold3d.Mesh(wb.astype(np.float32), b.mesh.faces.astype(np.uint32)))
     return (ma ^ mb).volume() > max_shared * min(ma.volume(), mb.volume())
-
-
-def _volume(v: np.ndarray, f: np.ndarray) -> float:
-    tri = v[f]
-    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
 
 
 def _fit_pair(a, b, t: int, current: dict, config: HullFitConfig) -> set[str]:

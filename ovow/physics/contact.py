@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ovow.errors import require
-from ovow.scene import Mesh, Scene
+from ovow.scene import Mesh, Scene, rotation_angle_deg
 
 
 def mesh_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -362,7 +362,6 @@ def level_on_ground(
     from ovow.export.inertia import mass_properties
     from ovow.scene import Motion
 
-    trimesh = require("trimesh", "levelling")
     instances, turned = [], {}
     for inst in scene.instances:
         if inst.motion == Motion.DEFORMABLE:
@@ -370,19 +369,19 @@ def level_on_ground(
             continue
         com = mass_properties(inst).com
         normals = resting_normals(inst.mesh, com, min_face)
-        corner = np.asarray(trimesh.convex.convex_hull(np.asarray(inst.mesh.vertices, np.float64)).vertices)
+        vertices = np.asarray(inst.mesh.vertices, np.float64)
         poses = inst.poses.copy()
         frames = [0] if inst.motion == Motion.STATIC else range(len(poses))  # a static object has one pose
         largest = 0.0
         for t in frames:
             R, p = poses[t, :3, :3], poses[t, :3, 3]
-            if float((corner @ R[2]).min() + p[2]) > reach:
+            if float((vertices @ R[2]).min() + p[2]) > reach:  # the lowest point (a hull vertex) off the ground
                 continue
             Q = level_rotation(R, normals, max_tilt_deg, min_tilt_deg)
             c = R @ com + p
             poses[t, :3, :3] = Q @ R
             poses[t, :3, 3] = Q @ (p - c) + c
-            largest = max(largest, float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1.0) / 2.0, -1.0, 1.0)))))
+            largest = max(largest, float(rotation_angle_deg(Q)))
         if inst.motion == Motion.STATIC:
             poses[:] = poses[0]
         if largest > 0:

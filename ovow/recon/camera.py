@@ -22,7 +22,7 @@ import numpy as np
 
 from ovow.errors import ReconstructionError, require
 from ovow.progress import progress
-from ovow.scene import Camera, invert_se3
+from ovow.scene import Camera, invert_se3, rotation_angle_deg
 
 
 @dataclass(frozen=True)
@@ -77,10 +77,6 @@ def scaled_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
 
 def _gray(color: np.ndarray) -> np.ndarray:
     return (color.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
-
-
-def _rotation_deg(T: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def track_camera(seq, *, static_mask_fn=None, config: CameraConfig = CameraConfig()) -> CameraResult:
@@ -166,7 +162,7 @@ def _odometry(depths, grays, Ks, config: CameraConfig):
     for t in progress(range(1, T), "camera odometry", total=T - 1):
         rel, fit = register(t, key, rel_prev)
         too_far = (np.linalg.norm(rel[:3, 3]) > config.keyframe_distance
-                   or _rotation_deg(rel) > config.keyframe_angle_deg)
+                   or rotation_angle_deg(rel[:3, :3]) > config.keyframe_angle_deg)
         if (fit < config.keyframe_fitness or too_far) and key != t - 1:
             # the keyframe no longer overlaps enough: the previous frame becomes the keyframe
             key = t - 1

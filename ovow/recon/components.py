@@ -115,6 +115,16 @@ def _jumps(depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
     return out
 
 
+#: CIELAB weights when colours are compared: lightness counts half (shading makes one object light and
+#: dark; chroma tells two objects apart)
+LAB_WEIGHT = np.array([0.5, 1.0, 1.0])
+
+
+def colour_of(lab: np.ndarray) -> np.ndarray:
+    """(3,) median colour of (..., 3) CIELAB pixels, weighted by :data:`LAB_WEIGHT` for comparing."""
+    return np.median(np.asarray(lab).reshape(-1, 3), axis=0) * LAB_WEIGHT
+
+
 def lab_colour(color: np.ndarray) -> np.ndarray:
     """(h, w, 3) float CIELAB (L in 0-100) of an RGB uint8 image."""
     cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
@@ -147,8 +157,7 @@ def _colour_regions(comp: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndima
     regions under ``colour_min_region`` pixels (print, highlights) join the neighbour they border most.
     """
     cv2 = require("cv2", "colour segmentation", "opencv-python-headless")
-    # lightness counts half: shading makes one object light and dark, chroma tells two objects apart
-    pix = (lab[comp] * np.array([0.5, 1.0, 1.0])).astype(np.float32)
+    pix = (lab[comp] * LAB_WEIGHT).astype(np.float32)
     k = min(cfg.colour_groups, len(pix) // cfg.colour_min_region)
     regions = np.zeros(comp.shape, np.int32)
     if k < 2:
@@ -213,7 +222,7 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
     if n < 2:
         return [comp]
     masks = [regions == i for i in range(1, n + 1)]
-    means = [np.median(lab[m], axis=0) * np.array([0.5, 1.0, 1.0]) for m in masks]
+    means = [colour_of(lab[m]) for m in masks]
     parent = list(range(n))
 
     def root(i):
@@ -295,8 +304,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         host = np.bincount(near).argmax() if len(near) else 0
         # a foot has its object's colour; a low piece of another colour is a flat object (a board under a
         # can), unless it lies on the support: the table seen through a hole (a torus, a handle)
-        if host and np.linalg.norm((np.median(lab[sl][piece], axis=0) - np.median(lab[out == host], axis=0))
-                                   * [0.5, 1.0, 1.0]) < cfg.colour_split_delta:
+        if host and np.linalg.norm(colour_of(lab[sl][piece]) - colour_of(lab[out == host])) < cfg.colour_split_delta:
             out[sl][piece] = host
         elif on_support[sl][piece].mean() < 0.5:
             n_out += 1
@@ -395,7 +403,7 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
         foot = own & (height[sl] < stats[i][0] + cfg.touch_height)
         over[i] = table[sl][foot].mean() >= 0.5 if foot.any() else False
-        colour[i] = np.median(lab[sl][own], axis=0) * np.array([0.5, 1.0, 1.0])  # shading: lightness counts half
+        colour[i] = colour_of(lab[sl][own])
         grown = ndimage.binary_dilation(own, structure=ring)
         adjacent[i] = {int(j) for j in np.unique(labels[sl][grown]) if j and j != i}
         ring_px = grown & ~own

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.progress import progress
-from ovow.recon.geometry import backproject, transform
+from ovow.recon.geometry import backproject, kabsch, transform
 from ovow.scene import Camera, Mesh, invert_se3
 
 
@@ -110,18 +110,6 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(vn, faces[:, k], fn)
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid transform minimising |R src + t - dst|^2."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
 
 
 def observed_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
@@ -329,7 +317,7 @@ def _track(seq, camera, masks, template, anchor, pose_anchor, support, cfg) -> D
     poses = np.zeros((T, 4, 4))
     local = np.zeros_like(world)
     for t in range(T):
-        poses[t] = pose_anchor if t == anchor else _kabsch(verts0, world[t])
+        poses[t] = pose_anchor if t == anchor else kabsch(verts0, world[t])
         inv = invert_se3(poses[t])
         local[t] = world[t] @ inv[:3, :3].T + inv[:3, 3]
     return DeformResult(poses, local, residual)

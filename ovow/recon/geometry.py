@@ -73,6 +73,20 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return rows, cols, z
 
 
+def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms taking points P (..., N, 3) onto Q (..., N, 3) in least squares."""
+    p0, q0 = P.mean(axis=-2, keepdims=True), Q.mean(axis=-2, keepdims=True)
+    u, _, vt = np.linalg.svd(np.swapaxes(P - p0, -1, -2) @ (Q - q0))
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    u[..., :, 2] *= d[..., None]  # a reflection is no rigid motion
+    R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
+    T = np.zeros(P.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = q0[..., 0, :] - np.einsum("...ij,...j->...i", R, p0[..., 0, :])
+    T[..., 3, 3] = 1.0
+    return T
+
+
 def sample_surface(mesh: Mesh, n: int, *, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``n`` points spread evenly over the surface and their outward unit normals, object frame.
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ovow.scene import Motion, invert_se3
+from ovow.scene import Motion, invert_se3, rotation_angle_deg
 
 
 @dataclass(frozen=True)
@@ -121,8 +121,7 @@ def measure_motion(
     rel = invert_se3(poses[anchor]) @ poses[used]
     # the object frame's origin is the mesh centre (mesh stage), so this is the centre's displacement
     shift = np.linalg.norm(poses[used, :3, 3] - poses[anchor, :3, 3], axis=1)
-    cos = np.clip((np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.degrees(np.arccos(cos))
+    angle = rotation_angle_deg(rel[:, :3, :3])
     translation = float(np.percentile(shift, config.percentile))
     rotation = float(np.percentile(angle, config.percentile))
     residual = rmse[used & np.isfinite(rmse)]
@@ -224,7 +223,7 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     distance, free = np.full(T, np.nan), np.full(T, np.nan)
     H, W = masks.shape[1:]
     # unit direction from the posed mesh centre (the object frame's origin) to the camera centre
-    eye = np.stack([camera.camera_to_world(t)[:3, 3] - poses[t][:3, 3] for t in range(T)])
+    eye = camera.centers - poses[:, :3, 3]
     eye /= np.maximum(np.linalg.norm(eye, axis=1, keepdims=True), 1e-12)
     for t in range(T):
         if masks[t].sum() < 10:

@@ -138,14 +138,13 @@ def _stacked(wi: np.ndarray, wj: np.ndarray, shared_points: np.ndarray, up: np.n
     return _footprint(shared_points, up) >= config.stacked_cover * _footprint(w_upper, up)
 
 
-def _split(manifold3d, a: Instance, b: Instance, ma, mb, shared, direction: np.ndarray, up: np.ndarray):
-    """Both objects cut by the upright plane across ``direction`` through the centre of ``shared``.
+def _split(manifold3d, a: Instance, b: Instance, ma, mb, points: np.ndarray, direction: np.ndarray, up: np.ndarray):
+    """Both objects cut by the upright plane across ``direction`` through the centre of the shared volume.
 
-    Each loses what lies on the other's side of the plane within the upright prism over
-    ``shared``: its half of the shared volume, and any part of the taller one's completion
+    ``points`` (N, 3) are the shared volume's vertices (world). Each loses what lies on the
+    other's side of the plane within the upright prism over them: its half of the shared volume, and any part of the taller one's completion
     that hangs over the shorter one beyond the plane (a lip that would rest on it).
     """
-    points = np.asarray(shared.to_mesh().vert_properties, np.float64)[:, :3]
     centre = points.mean(axis=0)
     if direction @ (_world(b).mean(axis=0) - _world(a).mean(axis=0)) < 0:
         direction = -direction  # from a towards b
@@ -193,7 +192,7 @@ def resolve_overlaps(
                 notes.append(f"{out[upper].label} cut by {out[lower].label} ({volume * 1e6:.0f} cm^3 shared, stacked)")
                 continue
             direction = thinnest_direction(points, horizontal_directions(config.n_directions, up))
-            new_i, new_j = _split(manifold3d, out[i], out[j], mi, mj, shared, direction, up)
+            new_i, new_j = _split(manifold3d, out[i], out[j], mi, mj, points, direction, up)
             if new_i is None or new_j is None:
                 notes.append(f"{label_i} and {label_j} share {volume * 1e6:.0f} cm^3; the split failed, left as is")
                 continue

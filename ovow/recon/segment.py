@@ -35,7 +35,7 @@ import numpy as np
 from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
-from ovow.recon.components import frame_components, grid_points, lab_colour, to_world
+from ovow.recon.components import colour_of, frame_components, grid_points, lab_colour, to_world
 from ovow.scene import Camera, Ground
 
 #: points per frame a track keeps for fragment merging
@@ -355,6 +355,10 @@ class _Tracker:
             self.colours.append([])
             self._record(len(self.frames) - 1, t, mask, cp, lab)
 
+    def _colour(self, g: list[int]) -> np.ndarray:
+        """(3,) comparison colour of tracks ``g`` (:func:`ovow.recon.components.colour_of`)."""
+        return colour_of(np.array([c for k in g for c in self.colours[k]]))
+
     def _continues(self, g: list[int], j: int) -> bool:
         """Does track ``j`` continue group ``g``, which ended as (or just before) ``j`` began?
 
@@ -378,9 +382,7 @@ class _Tracker:
             ref = start  # a hand-over: the group ends just after ``j`` begins; compare where both are seen
         else:
             return False
-        colour_g = np.median(np.concatenate([self.colours[k] for k in g]).reshape(-1, 3), axis=0)
-        colour_j = np.median(np.asarray(self.colours[j]), axis=0)
-        if np.linalg.norm((colour_g - colour_j) * [0.5, 1.0, 1.0]) >= cfg.colour_split_delta:
+        if np.linalg.norm(self._colour(g) - self._colour([j])) >= cfg.colour_split_delta:
             return False
         before = [self.samples[k][ref] for k in g if ref in self.samples[k]]
         if not before:
@@ -425,8 +427,7 @@ class _Tracker:
             for k in g:
                 for t, p in self.samples[k].items():
                     samples.setdefault(t, []).append(p)
-            colour = np.median(np.concatenate([self.colours[k] for k in g]).reshape(-1, 3), axis=0)
-            return {t: np.concatenate(p) for t, p in samples.items()}, colour * np.array([0.5, 1.0, 1.0])
+            return {t: np.concatenate(p) for t, p in samples.items()}, self._colour(g)
 
         groups = [list(g) for g in groups]
         infos = [info(g) for g in groups]

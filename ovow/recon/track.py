@@ -39,7 +39,7 @@ import numpy as np
 
 from ovow.errors import InputError, require
 from ovow.progress import progress
-from ovow.recon.geometry import backproject, sample_surface, transform
+from ovow.recon.geometry import backproject, kabsch, sample_surface, transform
 from ovow.scene import Camera, Mesh, invert_se3
 
 
@@ -558,20 +558,6 @@ class _Registrar:
         return np.asarray(feature.data).T
 
 
-def _kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) rigid transforms taking points P (..., N, 3) onto Q (..., N, 3) in least squares."""
-    p0, q0 = P.mean(axis=-2, keepdims=True), Q.mean(axis=-2, keepdims=True)
-    u, _, vt = np.linalg.svd(np.swapaxes(P - p0, -1, -2) @ (Q - q0))
-    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
-    u[..., :, 2] *= d[..., None]  # a reflection is no rigid motion
-    R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
-    T = np.zeros(P.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = q0[..., 0, :] - np.einsum("...ij,...j->...i", R, p0[..., 0, :])
-    T[..., 3, 3] = 1.0
-    return T
-
-
 def _ransac_rigid(P: np.ndarray, Q: np.ndarray, distance: float, iterations: int, seed: int,
                   confidence: float = 0.999, batch: int = 2000) -> np.ndarray | None:
     """RANSAC over putative matches P[i] <-> Q[i] ((N, 3) each): the (4, 4) transform P -> Q with most inliers.
@@ -598,7 +584,7 @@ def _ransac_rigid(P: np.ndarray, Q: np.ndarray, distance: float, iterations: int
             ok &= (lp > 0.9 * lq) & (lq > 0.9 * lp) & (lp > 0)
         if not ok.any():
             continue
-        T = _kabsch(p[ok], q[ok])
+        T = kabsch(p[ok], q[ok])
         own = np.einsum("kij,kmj->kmi", T[:, :3, :3], p[ok]) + T[:, None, :3, 3]
         T = T[(np.linalg.norm(own - q[ok], axis=2) < distance).all(axis=1)]
         if not len(T):
@@ -615,4 +601,4 @@ def _ransac_rigid(P: np.ndarray, Q: np.ndarray, distance: float, iterations: int
     if best is None:
         return None
     inliers = np.linalg.norm(P @ best[:3, :3].T + best[:3, 3] - Q, axis=1) < distance
-    return _kabsch(P[inliers], Q[inliers]) if inliers.sum() >= 3 else best
+    return kabsch(P[inliers], Q[inliers]) if inliers.sum() >= 3 else best
