@@ -6,7 +6,9 @@ alone (segmentation and camera errors are the pipeline benchmark's business).
     python benchmarks/bench_mesh.py [--size 512] [--frames 108] [--seeds 0 1 2] [--repeat 3] [--out DIR]
 
 Prints, per object: median seconds over ``--repeat`` runs, volumetric IoU, symmetric mean
-surface distance (mm) and F-score at 1 cm, at the anchor frame; then means over objects and per shape.
+surface distance (mm), Chamfer-L2 (cm^2, the mean of the two directions' mean squared distances,
+as ``ovow bench`` reports it: a few large errors dominate it) and F-score at 1 cm, at the anchor
+frame; then means over objects and per shape.
 """
 
 from __future__ import annotations
@@ -42,8 +44,8 @@ def scene_dir(root: Path, seed: int, size: int, frames: int) -> Path:
     return out
 
 
-def compare(mesh, pose, gt_mesh, gt_pose) -> tuple[float, float, float]:
-    """(IoU, mean surface distance m, F-score at 1 cm) of two posed meshes."""
+def compare(mesh, pose, gt_mesh, gt_pose) -> tuple[float, float, float, float]:
+    """(IoU, mean surface distance m, F-score at 1 cm, Chamfer-L2 m^2) of two posed meshes."""
     import manifold3d
     from scipy.spatial import cKDTree
 
@@ -60,7 +62,8 @@ def compare(mesh, pose, gt_mesh, gt_pose) -> tuple[float, float, float]:
     d_ab, d_ba = cKDTree(pb).query(pa)[0], cKDTree(pa).query(pb)[0]
     precision, recall = (d_ab < 0.01).mean(), (d_ba < 0.01).mean()
     f = 2 * precision * recall / max(precision + recall, 1e-12)
-    return float(iou), float(0.5 * (d_ab.mean() + d_ba.mean())), float(f)
+    chamfer = 0.5 * (np.mean(d_ab**2) + np.mean(d_ba**2))
+    return float(iou), float(0.5 * (d_ab.mean() + d_ba.mean())), float(f), float(chamfer)
 
 
 def parse_args(doc: str, seeds: list[int]) -> argparse.Namespace:
@@ -107,16 +110,16 @@ def main() -> None:
             t0 = time.perf_counter()
             mesh, pose = reconstruct_mesh(seq, gt.camera, masks, anchor, support=gt.ground)
             times.append(time.perf_counter() - t0)
-        iou, dist, f = compare(mesh, pose, inst.mesh, inst.poses[anchor])
-        rows.append((statistics.median(times), iou, dist, f, mesh.watertight))
+        iou, dist, f, chamfer = compare(mesh, pose, inst.mesh, inst.poses[anchor])
+        rows.append((statistics.median(times), iou, dist, f, chamfer * 1e4, mesh.watertight))
         shapes.setdefault(inst.label.rsplit("_", 1)[0], []).append(iou)
         print(f"seed {seed} {RECIPES[seed % len(RECIPES)]['layout']:9s} {inst.label:12s} "
-              f"{rows[-1][0]:6.2f} s  IoU {iou:.3f}  dist {dist * 1000:5.2f} mm  F@1cm {f:.3f}  "
+              f"{rows[-1][0]:6.2f} s  IoU {iou:.3f}  dist {dist * 1000:5.2f} mm  CD-L2 {chamfer * 1e4:6.3f}  F@1cm {f:.3f}  "
               f"V {len(mesh.vertices)}  watertight {mesh.watertight}", flush=True)
-    t, iou, dist, f, wt = (np.array(c, float) for c in zip(*rows))
+    t, iou, dist, f, cd, wt = (np.array(c, float) for c in zip(*rows))
     print(f"\n{len(rows)} objects ({args.size} px, {args.frames} frames): median {np.median(t):.2f} s/object, "
           f"total {t.sum():.1f} s; mean IoU {iou.mean():.3f}, mean dist {dist.mean() * 1000:.2f} mm, "
-          f"mean F@1cm {f.mean():.3f}, watertight {wt.mean() * 100:.0f} %")
+          f"mean CD-L2 {cd.mean():.3f} cm^2, mean F@1cm {f.mean():.3f}, watertight {wt.mean() * 100:.0f} %")
     print("mean IoU per shape: " + ", ".join(f"{k} {np.mean(v):.3f} ({len(v)})" for k, v in sorted(shapes.items())))
 
 

@@ -130,3 +130,61 @@ def test_what_rests_on_top_is_not_filled_into_the_support():
     tall, tall_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
                                        config=MeshConfig(occluded_headroom_voxels=1e6))
     assert transform(tall.vertices, tall_pose)[:, 2].max() > 0.05
+
+
+def _vessel(radius=0.045, height=0.1, neck=0.02, wall=0.005) -> Mesh:
+    """A flask: a belly ``radius`` wide and a neck ``neck`` wide on top, hollow through a narrow opening."""
+    import manifold3d
+
+    def cyl(h, r, z):
+        return manifold3d.Manifold.cylinder(h, r, circular_segments=64).translate([0, 0, z])
+
+    body = cyl(height, radius, 0.0) + cyl(0.03, neck, height)
+    hollow = cyl(height - 2 * wall, radius - wall, wall) + cyl(0.03 + wall, neck - wall, height - wall)
+    return _solid(body - hollow)
+
+
+def test_a_vessel_belly_is_hollow_behind_its_narrow_neck():
+    """Free space seen through the neck is grown under the whole hidden wall, not only below the opening."""
+    flask = _vessel()
+    camera = _camera(target=(0.0, 0.0, 0.06), elevation=50.0)
+    seq, masks = _view([flask], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    solid, solid_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                         config=MeshConfig(vessel_max_wall=0.0))
+    assert mesh.watertight
+    iou, iou_solid = _iou(mesh, pose, flask), _iou(solid, solid_pose, flask)
+    assert iou > iou_solid + 0.1, (iou, iou_solid)
+    import trimesh
+
+    tm = trimesh.Trimesh(transform(mesh.vertices, pose), mesh.faces)
+    assert not tm.contains([[-0.025, 0.0, 0.05]])[0]  # in the belly, beyond the neck's radius
+
+
+def test_a_thick_ring_is_not_taken_for_a_vessel():
+    """A hole bounded by a wall thicker than ``vessel_max_wall`` (a torus, a thick washer) is not hollowed."""
+    ring = _tube(radius=0.06, height=0.04, wall=0.03)
+    camera = _camera(target=(0.0, 0.0, 0.02))
+    seq, masks = _view([ring], camera)
+    mesh, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    plain, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), config=MeshConfig(vessel_max_wall=0.0))
+    assert np.array_equal(mesh.faces, plain.faces) and np.allclose(mesh.vertices, plain.vertices)
+
+
+def test_a_foot_hidden_behind_a_nearer_object_is_filled_down_to_the_support():
+    """A can whose lower half a box in front hides stands on the support: it is not cut at its visible bottom."""
+    import manifold3d
+
+    can = _solid(manifold3d.Manifold.cylinder(0.1, 0.035, circular_segments=64).translate([-0.04, 0.0, 0.0]))
+    box = _box([0.05, 0.12, 0.06])
+    box = Mesh(box.vertices + [0.05, 0.0, 0.0], box.faces)
+    camera = _camera(target=(0.0, 0.0, 0.05), azimuth=0.0, elevation=25.0)
+    seq, masks = _view([box, can], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(1), 0, support=Ground())
+    cut, cut_pose = reconstruct_mesh(seq, camera, masks(1), 0, support=Ground(),
+                                     config=MeshConfig(hidden_foot=False))
+    assert mesh.watertight
+    assert transform(mesh.vertices, pose)[:, 2].min() < 0.005
+    assert transform(cut.vertices, cut_pose)[:, 2].min() > 0.02  # the box hides the can's lower part
+    iou, iou_cut = _iou(mesh, pose, can), _iou(cut, cut_pose, can)
+    assert iou > 0.8 and iou > iou_cut + 0.15, (iou, iou_cut)

@@ -2,7 +2,7 @@
 
 The mesh stage hands over ``H``: the voxels no view saw as free space, inside the object's
 anchor frustum and above its support. A view from one side leaves ``H`` holding a "shadow"
-wedge behind the object and any cavity the object's own walls hide. Two priors about
+wedge behind the object and any cavity the object's own walls hide. Priors about
 objects resting on a support remove them, each only where the seen surface agrees with it:
 
 1. **Half turn** (every object). Most objects are symmetric under a half turn about a vertical
@@ -21,9 +21,14 @@ objects resting on a support remove them, each only where the seen surface agree
    seen surface or to a floor ``cavity_floor`` above the support. The continuation never
    crosses voxels hidden by another object (a box standing on a can hides the can's top), so
    occlusion by neighbours never hollows a solid.
+3. **Vessel** (within revolution). When the wall around such an opening is thin
+   (``vessel_max_wall``), the seen free space is also grown sideways under the hidden wall, up to
+   that wall thickness inside the outermost seen surface of each height: a vase's belly, wider
+   than its neck, is hollow too (:func:`_vessel_interior`).
 
-Both keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
-were seen (a mug handle) survive.
+All keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
+were seen (a mug handle) survive; inside a vessel the band is not kept (the band of the rim's inner
+face would close a narrow neck).
 """
 
 from __future__ import annotations
@@ -64,17 +69,20 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
     axis = _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, config.symmetry_slack)
     keep = _half_turn_kept(grid, occ, axis, up)
+    hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
         violation = max(_violation(grid, tolerant, _rotate(probe_s, axis, up, np.radians(a)))
                         for a in _REVOLUTION_TEST_ANGLES)
         log.debug("revolution test: %.1f %% of the rotated surface leaves H", 100 * violation)
         if violation <= config.revolution_max_violation:
-            keep &= _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config)
+            revolved, hollow = _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config)
+            keep &= revolved
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
     band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
-    return occ & (keep | band)
+    # ... and none of it inside a vessel: the band of the rim's inner face would close a narrow neck
+    return occ & (keep | (band & ~hollow))
 
 
 def _rotate(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray, angle: float) -> np.ndarray:
@@ -132,8 +140,9 @@ def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> 
     return kept
 
 
-def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config) -> np.ndarray:
-    """(N,) bool: voxels whose ring about the axis is in ``H``, less the continued cavities."""
+def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config):
+    """(N,) bool voxels whose ring about the axis is in ``H``, less the continued cavities; and (N,) bool
+    the voxels of a vessel's interior (see :func:`_vessel_interior`)."""
     # height along the axis and distance from it, per voxel, from the grid's three 1-D coordinates
     x, y, z = (grid.origin[k] - axis[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
     x, y, z = x[:, None, None], y[None, :, None], z[None, None, :]
@@ -161,5 +170,43 @@ def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d:
     cavity = free & enclosed
     for k in range(nh - 2, -1, -1):  # downwards, one layer at a time
         cavity[:, k] |= cavity[:, k + 1] & ~blocked[:, k] & ~floor[k]
-    empty = (free | cavity)[ri, hi]
-    return occ & ~empty
+    surface = per_cell(observed & (np.abs(tsdf) * config.trunc_voxels <= 1.0)) > 0
+    vessel = _vessel_interior(free & enclosed, surface, per_cell(foreign) > 0, floor, grid.voxel, config)
+    empty = (free | cavity | vessel)[ri, hi]
+    return occ & ~empty, vessel[ri, hi]
+
+
+def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarray, floor: np.ndarray,
+                     voxel: float, config) -> np.ndarray:
+    """(R, H) bool profile cells of a thin-walled vessel's hidden interior (cup, vase, pipe).
+
+    Free space seen through an opening (``opening``) is grown down and outwards through the
+    hidden part of the profile, up to the wall thickness measured at the opening inside the
+    outermost seen surface of each height: a vase's belly wider than its neck is hollow too.
+    Applies only when that thickness is at most ``vessel_max_wall`` (a torus's hole is bounded
+    by its whole tube: not a vessel). The growth never crosses seen surface, voxels hidden by
+    another object, or the floor ``cavity_floor`` above the support.
+    """
+    nr = surface.shape[0]
+    r = np.arange(nr)[:, None]
+    outer = np.where(surface.any(axis=0), nr - 1 - np.argmax(surface[::-1], axis=0), -1)  # (H,) outermost seen radius
+    rows = np.flatnonzero(opening.any(axis=0) & (outer >= 0))
+    if len(rows) == 0:
+        return np.zeros_like(opening)
+    widest = nr - 1 - np.argmax(opening[::-1, rows], axis=0)
+    # the seen free space ends a cell short of the wall (H was dilated by one for the free test) and the
+    # outermost surface cell holds voxels up to one outside the surface: two cells are not wall
+    wall = max(int(np.ceil(np.median(outer[rows] - widest))) - 2, 1)
+    if wall * voxel > config.vessel_max_wall:
+        return np.zeros_like(opening)
+    passable = (r + wall < outer[None, :]) & ~surface & ~foreign & ~floor[None, :]
+    grown = opening & passable
+    while True:  # flood down and sideways (the profile is small: tens of cells a side)
+        step = np.zeros_like(grown)
+        step[:, :-1] |= grown[:, 1:]
+        step[1:] |= grown[:-1]
+        step[:-1] |= grown[1:]
+        step &= passable & ~grown
+        if not step.any():
+            return grown
+        grown |= step

@@ -11,7 +11,9 @@ weights we build the solid from the depth itself, on one voxel grid in the objec
    Anywhere in the image a voxel lying in front of the measured surface is free space and is
    carved. Candidates are the voxels inside the anchor's (dilated) mask frustum and above the
    support plane, so what stays is the visible surface plus everything hidden behind it down
-   to the support (objects rest on something).
+   to the support (objects rest on something). When a nearer object hides the bottom (it rises
+   above the visible bottom next to it: it stands in front, not under), the hidden space straight
+   below the seen surface is admitted too, down to the support.
 3. **Completion of the hidden side** (:mod:`ovow.recon.completion`). A single view leaves a
    "shadow" wedge behind the object and hides cavities behind its own walls. Objects resting on
    a support are, as a rule, symmetric under a half turn about a vertical axis, so the hidden
@@ -71,7 +73,16 @@ class MeshConfig:
     revolution_max_violation: float = 0.1
     #: a ring about the axis is emptied when more than this fraction of it was seen free (not one stray voxel)
     revolution_free_fraction: float = 0.1
+    #: hidden space straight below the seen surface (down to the support) is the object's, also where it
+    #: projects outside its mask: a foot hidden behind a nearer object is filled, not cut at the visible bottom
+    hidden_foot: bool = True
+    #: ... when what hides it rises this far above the visible bottom next to it: a can on a book sees the
+    #: book's top in front of its base at its own bottom height (it rests there), a vase in front is higher
+    foot_occluder_voxels: float = 2.0
     cavity_floor: float = 0.006  #: a continued cavity stops this high above the support (a cup's hidden floor)
+    #: a cavity seen through an opening is grown under the whole hidden wall (a vase's belly) when the
+    #: wall at the opening is at most this thick (cups, vases, pipes 4-6 mm; a torus's hole: its 2-4 cm tube)
+    vessel_max_wall: float = 0.012
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
     support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
@@ -123,9 +134,8 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
     grid = _Grid.around(anchor_pts, up, plane_d, config)
-    top = float(np.max(anchor_pts @ up))  # highest seen point, along up
     occ, field, observed, foreign = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d,
-                                                    top, config)
+                                                    anchor_pts, config)
     if config.symmetric_completion:
         occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config)
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
@@ -292,7 +302,7 @@ class _Grid:
         return flat, inside
 
 
-def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, top: float,
+def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, anchor_pts: np.ndarray,
                     config: MeshConfig):
     """Occupancy (not carved, in the anchor mask frustum, above the support), TSDF and observed flags.
 
@@ -301,6 +311,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view).
     """
     cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
+    top = float(np.max(anchor_pts @ up))  # highest seen point, along up
     n = int(np.prod(grid.shape))
     cand = np.arange(n)
     pts = grid.centers(cand).astype(np.float32)
@@ -322,6 +333,12 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     margin = config.carve_margin_voxels * grid.voxel
     behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
     admitted = frustum[r, c] | ((outline[r, c] > 0) & behind)
+    if plane_d is not None and config.hidden_foot and _foot_hidden_in_front(
+            seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts, up, plane_d, margin,
+            config.foot_occluder_voxels * grid.voxel):
+        # what rests on the support stands on its own footprint: hidden space straight below the seen
+        # surface is ours too, though it projects outside the mask (a can's foot behind a vase)
+        admitted |= behind & _under_seen(pts[inside], anchor_pts, up, grid.voxel)
     # outside our own mask (hidden by another object, or in the dilation ring next to one) only up to
     # our highest seen point: what hides the space above is resting on us (a mug on a book)
     by_other = admitted & (mask0[r, c] == 0)
@@ -369,6 +386,52 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     foreign = np.zeros(n, bool)
     foreign[cand[by_other & ~carved]] = True
     return occ, tsdf, observed, foreign
+
+
+def _foot_hidden_in_front(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray,
+                          seen: np.ndarray, up: np.ndarray, plane_d: float, margin: float, rise: float) -> bool:
+    """Whether the object's bottom is hidden by something standing in front of it, not resting under it.
+
+    Looks at the pixels just outside the mask that are nearer than the mask next to them (the
+    occluders' edge): their median height above the support must exceed the visible bottom by ``rise``.
+    """
+    cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
+    from scipy import ndimage
+
+    m = mask.astype(np.uint8)
+    ring = (cv2.dilate(m, np.ones((7, 7), np.uint8)) > 0) & ~mask & (depth > 0)
+    # depth of the nearest mask pixel, for every pixel
+    _, (ri, ci) = ndimage.distance_transform_edt(~mask, return_indices=True)
+    near = ring & (depth < depth[ri, ci] - margin)
+    if near.sum() < 10:
+        return False
+    pts, _ = backproject(depth, K, near)
+    height = transform(pts, invert_se3(ref_to_cam)) @ up + plane_d
+    bottom = float(np.percentile(seen @ up + plane_d, 2))
+    return float(np.median(height)) > bottom + rise
+
+
+def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) bool: ``points`` straight below the seen points (their columns along ``up``, a voxel wide,
+    small gaps closed) and no higher than the highest seen point. Not their convex outline: a
+    dumbbell's bar does not make the space under it a column of the object."""
+    from scipy import ndimage
+
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    basis = np.stack([a, np.cross(up, a)], axis=1)
+    uv_seen, uv = seen @ basis, points @ basis
+    lo = uv_seen.min(axis=0) - 2 * voxel
+    cells = np.floor((uv_seen - lo) / voxel).astype(np.int64)
+    shape = tuple(cells.max(axis=0) + 3)
+    foot = np.zeros(shape, bool)
+    foot[cells[:, 0], cells[:, 1]] = True
+    foot = ndimage.binary_dilation(ndimage.binary_closing(foot, iterations=3), iterations=1)
+    ij = np.floor((uv - lo) / voxel).astype(np.int64)
+    ok = np.all((ij >= 0) & (ij < np.array(shape)), axis=1)
+    under = np.zeros(len(points), bool)
+    under[ok] = foot[ij[ok, 0], ij[ok, 1]]
+    return under & (points @ up <= float(np.max(seen @ up)))
 
 
 # --------------------------------------------------------------------------- surface
