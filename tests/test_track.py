@@ -203,3 +203,48 @@ def test_global_registration_is_repeatable():
     truth = camera.world_to_camera[5] @ poses[5]
     # the box's centre is its origin, so the position is right whichever symmetric turn was found
     assert np.linalg.norm(T_cam[:3, 3] - truth[:3, 3]) < 0.005
+
+
+def _striped(points: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: eight red / white stripes around the z axis (a mug's pattern, no handle)."""
+    stripe = (np.floor(np.arctan2(points[:, 1], points[:, 0]) / (np.pi / 4)) % 2).astype(bool)
+    return np.where(stripe[:, None], [220, 220, 220], [200, 40, 40]).astype(np.uint8)
+
+
+def _spinning_cylinder(T: int, min_texture: float):
+    """A striped cylinder spinning about its own axis in place: to geometry every frame looks the
+    same, only the texture shows the turn. Returns the rotation errors (deg) per frame."""
+    import trimesh
+
+    from ovow.io.sequence import ArraySequence
+    from ovow.recon.geometry import transform
+
+    cyl = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=96)
+    mesh = Mesh(cyl.vertices, cyl.faces, vertex_colors=np.concatenate(
+        [_striped(cyl.vertices), np.full((len(cyl.vertices), 1), 255, np.uint8)], axis=1))
+    poses = np.stack([make_pose(_yaw(np.radians(1.5 * t)), [0.0, 0.0, 0.05]) for t in range(T)])
+    table = trimesh.creation.box([3.0, 3.0, 0.02])
+    table.apply_translation([0, 0, -0.01])
+    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
+    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at([0.0, -0.35, 0.25], [0, 0, 0.05])[None], T, 0), 160, 160)
+    seq = render_rgbd([mesh, Mesh(table.vertices, table.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
+                      camera)
+    rgb = np.stack([f.color for f in seq])
+    for t, frame in enumerate(seq):  # paint the stripes where the cylinder is seen
+        rows, cols = np.nonzero(frame.mask == 1)
+        z = frame.depth[rows, cols]
+        cam = np.stack([(cols - K[0, 2]) * z / K[0, 0], (rows - K[1, 2]) * z / K[1, 1], z], axis=1)
+        obj = transform(cam, invert_se3(camera.world_to_camera[t] @ poses[t]))
+        rgb[t, rows, cols] = _striped(obj)
+    seq = ArraySequence(rgb, np.stack([f.depth for f in seq]), K=K, masks=np.stack([f.mask for f in seq]))
+    masks = np.stack([f.mask == 1 for f in seq])
+    result = track_instance(seq, camera, masks, mesh, 0, poses[0], config=TrackConfig(min_texture=min_texture))
+    return _errors(result, poses)[1]
+
+
+def test_colour_sees_the_spin_geometry_cannot():
+    r_err = _spinning_cylinder(12, TrackConfig().min_texture)
+    assert np.median(r_err) < 2.0 and r_err.max() < 4.0, r_err
+    # without colour the spin is blind to ICP: the pose keeps its prediction and falls behind
+    r_blind = _spinning_cylinder(12, 2.0)
+    assert r_blind.max() > 10.0, r_blind

@@ -14,8 +14,13 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   above is one plane to ICP, so its turn in that plane went unseen and the pose drifted with
   a wrong velocity (30-180 deg on the 4d benchmark). Gauss-Newton on the point-to-plane
   residuals together with the rendered silhouette's outline against the observed mask's
-  signed distance (:meth:`_Registrar._refine_with_outline`) fixes it; it needs no texture
-  (the paper's "coloured ICP where geometry is weak" does).
+  signed distance (:meth:`_Registrar._refine_with_outline`) fixes it; it needs no texture.
+- Where geometry leaves a motion unobserved and the mesh is textured (its fused vertex
+  colours vary), coloured ICP (Open3D, Park et al. 2017) runs before the outline step: the
+  paper's "coloured ICP where geometry is weak". It sees the spin of a mug whose handle is
+  out of view. Its steps are capped (``colour_max_turn_deg``), because texture has local
+  minima one period away. A re-registered pose that turns more than ``max_turn_deg`` from
+  the prediction is taken only when no other candidate is left.
 - At the anchor frame the pose comes from the mesh stage (the mesh was built there); ICP only
   scores it.
 - From the anchor we track forwards and backwards (eq. 8), each frame starting from a
@@ -40,7 +45,7 @@ import numpy as np
 from ovow.errors import InputError, require
 from ovow.progress import progress
 from ovow.recon.geometry import backproject, kabsch, sample_surface, transform
-from ovow.scene import Camera, Mesh, invert_se3
+from ovow.scene import Camera, Mesh, invert_se3, rotation_angle_deg
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,10 @@ class TrackConfig:
     min_fitness: float = 0.6  #: below this fraction of explained observed points, re-register globally
     max_rmse: float = 0.005  #: above this inlier rmse, re-register globally
     min_observed: int = 30  #: fewer valid masked depth pixels than this: the object counts as unseen
+    colour_geometric: float = 0.968  #: colour ICP's weight of the geometric term (Open3D's default; 1 - it goes to colour)
+    colour_iterations: int = 20  #: most coloured-ICP iterations
+    colour_max_turn_deg: float = 10.0  #: a coloured-ICP step turning more than this is a slip to another texture period and is dropped
+    min_texture: float = 0.04  #: colour ICP runs only on models whose vertex luminance varies at least this much (std, 0-1)
     silhouette_weight: float = 0.3  #: weight of the mask-outline term against the depth term in the last refinement (0: off)
     silhouette_iterations: int = 2  #: renderings of that refinement (each pairs points and finds the outline anew)
     silhouette_steps: int = 3  #: most Gauss-Newton steps per rendering
@@ -68,6 +77,7 @@ class TrackConfig:
     fpfh_voxel_fraction: float = 0.03  #: FPFH down-sampling voxel, fraction of the mesh diagonal (0.05+ confuses box faces)
     ransac_iterations: int = 50000  #: RANSAC trials of the global registration
     pick_margin: float = 0.05  #: after a re-registration, candidates this close to the best fitness go to the one nearest the prediction
+    max_turn_deg: float = 45.0  #: a re-registered pose turning farther than this from the prediction is taken only if no other is left (a frame is 1/30 s: a mug does not flip in one)
     seed: int = 0  #: seeds the surface sampling and RANSAC (results are repeatable)
 
 
@@ -154,17 +164,18 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
             history[step] = [t]
             continue
         # constant velocity in world: the last frame-to-frame motion, applied once more
-        guess = prev if len(past) < 2 else prev @ invert_se3(poses[past[-2]]) @ prev
+        velocity = np.eye(4) if len(past) < 2 else prev @ invert_se3(poses[past[-2]])
+        guess = velocity @ prev
         E = camera.world_to_camera[t]
-        T_cam, fit, err = reg.icp(obs, E @ guess)
+        T_cam, fit, err = reg.icp(obs, E @ guess, colour=True)
         lost = fit < config.min_fitness or err > config.max_rmse
         if lost:
             rereg.append(t)
             candidates = [(T_cam, fit, err)]
             for start in (E @ prev, reg.global_registration(obs)):
                 if start is not None:
-                    candidates.append(reg.icp(obs, start))
-            T_cam, fit, err = _pick(candidates, E @ guess, config.pick_margin)
+                    candidates.append(reg.icp(obs, start, colour=True))
+            T_cam, fit, err = _pick(candidates, E @ guess, config.pick_margin, config.max_turn_deg)
         poses[t] = invert_se3(E) @ T_cam
         _orthonormalize(poses[t])
         fitness[t], rmse[t] = fit, err
@@ -177,17 +188,20 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
     return TrackResult(poses, fitness, rmse, sorted(rereg))  # backward frames were appended after forward ones
 
 
-def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray, margin: float
+def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray, margin: float, max_turn_deg: float
           ) -> tuple[np.ndarray, float, float]:
     """The best-fitting (pose, fitness, rmse); candidates within ``margin`` of the best fitness go to the
     pose closest to the prediction, because symmetric objects fit (almost) equally well in several
-    poses, the mesh is only approximate, and motion is smooth."""
+    poses, the mesh is only approximate, and motion is smooth. Candidates turned more than
+    ``max_turn_deg`` from the prediction count only when all are (a flipped pose of an imperfect
+    mesh can fit a little better than the true one)."""
+    plausible = [c for c in candidates if rotation_angle_deg(c[0][:3, :3] @ guess[:3, :3].T) <= max_turn_deg]
+    candidates = plausible or candidates
     best_fit = max(c[1] for c in candidates)
     close = [c for c in candidates if c[1] >= best_fit - margin]
 
     def turn(c):
-        cos = (np.trace(c[0][:3, :3].T @ guess[:3, :3]) - 1) / 2
-        return np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(c[0][:3, 3] - guess[:3, 3]) / 0.01
+        return np.radians(rotation_angle_deg(c[0][:3, :3] @ guess[:3, :3].T)) + np.linalg.norm(c[0][:3, 3] - guess[:3, 3]) / 0.01
 
     return min(close, key=turn)
 
@@ -232,6 +246,10 @@ def _keep_prediction_where_blind(T_new: np.ndarray, T_pred: np.ndarray, points: 
     return kept @ T_pred, True
 
 
+#: Rec. 601 luma weights (what Open3D's coloured ICP turns colours into)
+_LUMA = np.array([0.299, 0.587, 0.114])
+
+
 def _bilinear(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """``image`` sampled at fractional (rows, cols), inside ``0 .. shape - 1``."""
     r0, c0 = np.floor(rows).astype(int), np.floor(cols).astype(int)
@@ -257,6 +275,7 @@ class _Observation:
     eroded: bool  # the mask was eroded by ``mask_erosion_px`` before back-projection
     depth: np.ndarray  # (H, W) the frame's depth, metres
     mask: np.ndarray  # (H, W) bool, the object's (uneroded) mask
+    colour: np.ndarray  # (H, W, 3) float RGB in [0, 1]
 
 
 class _Registrar:
@@ -272,6 +291,10 @@ class _Registrar:
         self.raycaster.add_triangles(self.o3d.core.Tensor(mesh.vertices.astype(np.float32)),
                                      self.o3d.core.Tensor(mesh.faces.astype(np.uint32)))
         self._fpfh_model = None
+        # a textured model lets colour pin what geometry cannot (the spin of a mug whose handle is hidden)
+        self.faces = np.asarray(mesh.faces, np.int64)
+        self.colours = np.asarray(mesh.vertex_colors[:, :3], np.float64) / 255.0 if mesh.vertex_colors is not None else None
+        self.textured = self.colours is not None and float((self.colours @ _LUMA).std()) >= config.min_texture
 
     def observe(self, seq, camera: Camera, masks: np.ndarray, t: int) -> _Observation | None:
         """The object's masked depth at frame t (camera frame), or None if unseen."""
@@ -293,14 +316,16 @@ class _Registrar:
         lo, hi = pix.min(axis=0), pix.max(axis=0)
         grow = (hi - lo) // 4 + stride
         box = (np.maximum(lo - grow, 0), np.minimum(hi + grow, [camera.height - 1, camera.width - 1]))
+        colour = seq[t].color.astype(np.float64) / 255.0
         cloud = self.o3d.geometry.PointCloud(self.o3d.utility.Vector3dVector(pts))
-        return _Observation(cloud, camera.K[t], stride, box, is_eroded, depth, masks[t].astype(bool))
+        cloud.colors = self.o3d.utility.Vector3dVector(colour[pix[:, 0], pix[:, 1]])
+        return _Observation(cloud, camera.K[t], stride, box, is_eroded, depth, masks[t].astype(bool), colour)
 
-    def _cast(self, T_cam: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray):
+    def _cast(self, T_cam: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray, colour: bool = False):
         """Ray-cast the model posed at ``T_cam`` through pixels (rows, cols), (N,) each.
 
-        Returns object-frame hit points (N, 3) and normals (N, 3), camera depth (N,) and
-        whether each ray hit (N,) bool.
+        Returns object-frame hit points (N, 3) and normals (N, 3), camera depth (N,),
+        whether each ray hit (N,) bool, and with ``colour`` on a textured model the colour there (N, 3), else None.
         """
         o3d = self.o3d
         d_cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones(rows.size)], axis=1)
@@ -312,8 +337,14 @@ class _Registrar:
         ok = np.isfinite(t_hit)
         t_hit[~ok] = 0.0
         points = origin + t_hit[:, None] * d_obj
+        colours = None
+        if colour and self.textured:  # barycentric blend of the hit triangle's vertex colours
+            face = self.faces[np.where(ok, hit["primitive_ids"].numpy(), 0).astype(np.int64)]
+            uv = hit["primitive_uvs"].numpy().astype(np.float64)
+            w = np.stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]], axis=1)
+            colours = np.einsum("nk,nkc->nc", w, self.colours[face])
         # directions have unit camera-Z, so t is the depth
-        return points, hit["primitive_normals"].numpy().astype(np.float64), t_hit, ok
+        return points, hit["primitive_normals"].numpy().astype(np.float64), t_hit, ok, colours
 
     def _rendered(self, T_cam: np.ndarray, obs: _Observation):
         """Model surface points (object frame, with normals) seen through the observation's pixel grid from ``T_cam``.
@@ -324,7 +355,7 @@ class _Registrar:
         o3d = self.o3d
         (r0, c0), (r1, c1) = obs.box
         rows, cols = np.mgrid[r0:r1 + 1:obs.stride, c0:c1 + 1:obs.stride]
-        points, normals, z, ok = self._cast(T_cam, obs.K, rows.ravel(), cols.ravel())
+        points, normals, z, ok, colours = self._cast(T_cam, obs.K, rows.ravel(), cols.ravel(), colour=True)
         # drop model pixels hidden behind something nearer (another object): the observation lacks them too
         seen_depth = obs.depth[rows.ravel(), cols.ravel()]
         ok &= ~((seen_depth > 0) & (seen_depth < z - self.config.corr_fine) & ~obs.mask[rows.ravel(), cols.ravel()])
@@ -334,6 +365,8 @@ class _Registrar:
             ok = self.cv2.erode(grid, np.ones((2 * r + 1,) * 2, np.uint8), borderValue=0).ravel() > 0
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok]))
         cloud.normals = o3d.utility.Vector3dVector(normals[ok])
+        if colours is not None:
+            cloud.colors = o3d.utility.Vector3dVector(colours[ok])
         return cloud
 
     def _model(self, T_cam: np.ndarray | None):
@@ -348,8 +381,8 @@ class _Registrar:
         cloud.normals = self.o3d.utility.Vector3dVector(nrm)
         return cloud
 
-    def icp(self, obs: _Observation, T_cam: np.ndarray, *, refine: bool = True, outline: bool = True
-            ) -> tuple[np.ndarray, float, float]:
+    def icp(self, obs: _Observation, T_cam: np.ndarray, *, refine: bool = True, outline: bool = True,
+            colour: bool = False) -> tuple[np.ndarray, float, float]:
         """Register the observation to the model from ``T_cam`` (object-to-camera, (4, 4)).
 
         A coarse point-to-plane pass on the camera-facing samples; then ``render_passes`` times:
@@ -360,7 +393,8 @@ class _Registrar:
 
         Returns the refined pose, and the fitness and inlier rmse against the rendered model at
         ``corr_fine``. With ``refine=False`` the pose is only scored; with ``outline=False`` the
-        outline refinement (:meth:`_refine_with_outline`) is left out.
+        outline refinement (:meth:`_refine_with_outline`) is left out; with ``colour``, coloured ICP
+        (:meth:`_colour_icp`) runs where the geometry left a motion unobserved.
         """
         reg = self.o3d.pipelines.registration
         cfg = self.config
@@ -374,6 +408,7 @@ class _Registrar:
                                               crit).transformation
             T_cam = invert_se3(np.asarray(cam_to_obj))
             observed_mean = np.asarray(src.points).mean(axis=0)
+            weak = False  # did geometry leave a turn or slide unobserved (the spin of a mug whose handle is hidden)?
             for _ in range(cfg.render_passes):
                 T_pass = T_cam
                 target = self._rendered(T_cam, obs)
@@ -392,9 +427,12 @@ class _Registrar:
                     shift = observed_mean - transform(np.asarray(target.points), T_cam).mean(axis=0)
                     T_cam = T_cam.copy()
                     T_cam[:3, 3] += blind.T @ (blind @ shift)
+                weak = blind6
                 moved = np.linalg.norm(T_cam[:3, 3] - T_pass[:3, 3])
                 if (not len(blind) and not blind6) or moved < 0.1 * cfg.corr_fine:  # nothing left to fix
                     break
+            if colour and weak and self.textured:
+                T_cam = self._colour_icp(obs, T_cam)
             if outline and cfg.silhouette_weight > 0:
                 T_cam = self._refine_with_outline(obs, T_cam)
         target = self._rendered(T_cam, obs)
@@ -403,6 +441,32 @@ class _Registrar:
         score = reg.evaluate_registration(src, target, cfg.corr_fine, invert_se3(T_cam))
         rmse = score.inlier_rmse if score.fitness > 0 else np.inf
         return T_cam, float(score.fitness), float(rmse)
+
+    def _colour_icp(self, obs: _Observation, T_cam: np.ndarray) -> np.ndarray:
+        """Coloured ICP (Park et al. 2017, Open3D) against the textured model rendered at ``T_cam``.
+
+        Run after the geometric passes, it moves the pose along what geometry leaves free (the
+        spin of a mug whose handle is out of view, a box sliding along its face) where the
+        texture says so, and leaves it alone elsewhere (its geometric term keeps the fit).
+        """
+        reg = self.o3d.pipelines.registration
+        cfg = self.config
+        target = self._rendered(T_cam, obs)
+        if len(target.points) < cfg.min_observed:
+            return T_cam
+        crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, cfg.colour_iterations)
+        estimation = reg.TransformationEstimationForColoredICP(cfg.colour_geometric)
+        try:
+            cam_to_obj = reg.registration_colored_icp(obs.cloud, target, cfg.corr_fine, invert_se3(T_cam), estimation,
+                                                      crit)
+        except RuntimeError:  # Open3D raises when no point pairs lie within corr_fine: nothing to correct
+            return T_cam
+        T_new = invert_se3(np.asarray(cam_to_obj.transformation))
+        # colour has local minima one texture period away: a big step is a slip, not a correction
+        turn = rotation_angle_deg(T_new[:3, :3] @ T_cam[:3, :3].T)
+        if turn > cfg.colour_max_turn_deg or np.linalg.norm(T_new[:3, 3] - T_cam[:3, 3]) > cfg.corr_fine:
+            return T_cam
+        return T_new
 
     def _refine_with_outline(self, obs: _Observation, T_cam: np.ndarray) -> np.ndarray:
         """Gauss-Newton on the depth (point-to-plane) and the mask outline together, from ``T_cam``.
@@ -455,7 +519,7 @@ class _Registrar:
         scale = 0.5 * self.diag  # a rotation in radians times this is a motion in metres
         T_cam = T_cam.copy()
         for _ in range(cfg.silhouette_iterations):
-            pts, nrm, z, hit = self._cast(T_cam, K, rows, cols)
+            pts, nrm, z, hit, _ = self._cast(T_cam, K, rows, cols)
             grid = hit.reshape(shape).astype(np.uint8)
             edge = hit & border & (cv2.erode(grid, np.ones((3, 3), np.uint8), borderValue=0).ravel() == 0)
             edge &= nearer > z - 2 * cfg.corr_fine
