@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-import ovow.physics.assemble as assemble_module
+import ovow.physics.contact as contact_module
 from ovow.physics.assemble import assemble
 from ovow.scene import Camera, Instance, Mesh, Motion, Scene, make_pose
 from ovow.synth.toy import look_at
@@ -63,6 +63,6 @@ def test_slab_bent_over_a_block_is_not_dropped_into_it():
 
 def test_without_the_clearance_bound_the_slab_sinks_into_the_block(monkeypatch):
     # the case the bound exists for: the offset to the "ground" under the ends drops the middle into the block
-    monkeypatch.setattr(assemble_module, "_clearance_below", lambda *args, **kwargs: np.inf)
+    monkeypatch.setattr(contact_module, "clearance_below", lambda *args, **kwargs: np.inf)
     out = assemble(_slab_over_block(), ground="scene")
     assert _lowest_over_block(out) < BLOCK[2] - 0.01

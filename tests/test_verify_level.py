@@ -68,7 +68,7 @@ def test_tilted_objects_on_the_ground_are_levelled_and_lifted_ones_kept():
 
 def test_a_slightly_tilted_tall_box_stands_after_assembly():
     scene = _scene(_tilted_box("box_0", 12.0, motion="static"))
-    before = verify(assemble(scene, ground="scene", level_tilt_deg=0.0), **HULL)
+    before = verify(assemble(scene, ground="scene", level_tilt_deg=0.0, foot_max=0.0), **HULL)
     after = verify(assemble(scene, ground="scene"), **HULL)
     assert not before.stable  # left on one edge, it falls onto its face
     assert after.stable and after.valid, after.table()

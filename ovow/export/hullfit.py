@@ -206,12 +206,9 @@ def _meshes_overlap(a, b, t: int, max_shared: float) -> bool:
         return False
     if not (a.mesh.watertight and b.mesh.watertight):
         return False  # no volume to compare: the hulls decide
-    from ovow.errors import require
+    from ovow.solids import shared_fraction
 
-    manifold3d = require("manifold3d", "hull fitting")
-    ma = manifold3d.Manifold(manifold3d.Mesh(wa.astype(np.float32), a.mesh.faces.astype(np.uint32)))
-    mb = manifold3d.Manifold(manifold3d.Mesh(wb.astype(np.float32), b.mesh.faces.astype(np.uint32)))
-    return (ma ^ mb).volume() > max_shared * min(ma.volume(), mb.volume())
+    return shared_fraction(wa, a.mesh.faces, wb, b.mesh.faces, "hull fitting") > max_shared
 
 
 def _fit_pair(a, b, t: int, current: dict, config: HullFitConfig) -> set[str]:

@@ -16,7 +16,9 @@ Extensions to the paper, each a documented :class:`AssemblyConfig` field: static
 settle without the delta_max cap (``cap_static``), a mover that never touches anything is
 offset whole (``offset_movers``), an object tilted a little on the ground is first laid
 flat on its nearest resting face (``level_tilt_deg``, see
-:func:`ovow.physics.contact.level_on_ground`), a drop stops on the first surface below, floor
+:func:`ovow.physics.contact.level_on_ground`), an object on the ground whose contact does not
+hold its centre of mass gets a flat foot under it (``foot_max``, see :mod:`ovow.physics.foot`),
+a drop stops on the first surface below, floor
 candidates must be filmed from above (``max_camera_roll_deg``), and candidates are scored
 per object (see :func:`ovow.physics.ground.score_plane`).
 
@@ -33,7 +35,8 @@ import numpy as np
 
 from ovow.errors import AssemblyError
 from ovow.physics.config import AssemblyConfig, with_overrides
-from ovow.physics.contact import Body, ContactCloud, Settled, clearance_below, level_on_ground, settle_frame
+from ovow.physics.contact import Body, ContactCloud, Settled, level_on_ground, settle_frame
+from ovow.physics.foot import add_feet
 from ovow.physics.ground import alignment, apply_alignment, estimate_ground
 from ovow.progress import progress
 from ovow.scene import Motion, Scene, thaw
@@ -77,13 +80,17 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
         aligned, config.level_tilt_deg, config.tau_contact * diagonal, config.level_min_face, config.level_min_tilt_deg
     )
 
-    dz, records = _settle(aligned, clouds, diagonal, config)
+    dz, records, on_ground = _settle(aligned, clouds, diagonal, config)
     shifted = shift_z(aligned, dict(zip(aligned.labels, dz)))
+    feet = {}
+    if config.foot_max > 0:
+        shifted, feet = add_feet(shifted, on_ground, config.eps * diagonal, config.foot_tilt_deg, config.foot_max)
     meta = thaw(scene.meta)
     meta["assembly"] = {
         "objects": records,
         "ground": ground_info,
         "levelled_deg": levelled,
+        "feet_m": feet,
         "diagonal_m": diagonal,
         "tolerances_m": {k: getattr(config, k) * diagonal for k in ("eps", "delta_max", "tau_contact")},
         "config": dataclasses.asdict(config),
@@ -210,13 +217,11 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
     if movers:
         target, lower, mover_results = _settle_movers(scene, clouds, static, movers, caps, dz, kw)
         if config.offset_movers:
-            # a mover that never touches anything in the whole video is offset, not flying
+            # a mover that never touches anything in the whole video is offset, not flying; by no more than
+            # it could drop at any frame (settle_frame's room: to its support, and on a drop to the ground to
+            # any surface under it, e.g. a block under the middle of a slab whose ends hang beside it)
             for i in movers:
-                offsets[i] = max(0.0, min(r.gap for r in mover_results[i]) - eps)
-            # the gap is to the support the centre rule picked ("ground" for a slab whose middle rests
-            # on a block and whose ends hang beside it): never drop a mover farther than any surface under it
-            for i in np.flatnonzero(offsets):
-                offsets[i] = max(0.0, min(offsets[i], _clearance_below(scene, clouds, i, dz, kw["min_normal_z"]) - eps))
+                offsets[i] = max(0.0, min(r.room for r in mover_results[i]))
             if offsets.any():
                 first = mover_results
                 dz[movers] = -offsets[movers, None]
@@ -231,20 +236,11 @@ def _settle(scene: Scene, clouds: list[ContactCloud], diagonal: float, config: A
     records = {
         inst.label: _record(inst.motion, dz[i], results[i], offsets[i]) for i, inst in enumerate(scene.instances)
     }
-    return dz, records
-
-
-def _clearance_below(scene: Scene, clouds, i: int, dz: np.ndarray, min_normal_z: float) -> float:
-    """Smallest vertical clearance (m) over the video between any contact point of instance ``i`` and the
-    upward surface of another object under it (the others corrected by ``dz``); see :func:`clearance_below`."""
-    n, T = dz.shape
-    best = np.inf
-    for t in range(T):
-        (body,) = _bodies(scene, clouds, [i], t, True, [np.inf] * n, dz)
-        points = body.world(np.arange(len(body.cloud.points)))
-        for other in _bodies(scene, clouds, [j for j in range(n) if j != i], t, False, [np.inf] * n, dz):
-            best = min(best, clearance_below(points, other, min_normal_z))
-    return best
+    # what stands on the ground at frame 0, where the exported model (and ovow verify) starts
+    on_ground = {
+        inst.label: results[i][0].support == "ground" and results[i][0].contact for i, inst in enumerate(scene.instances)
+    }
+    return dz, records, on_ground
 
 
 def _settle_movers(scene: Scene, clouds, static: list[int], movers: list[int], caps, dz: np.ndarray, kw: dict):

@@ -69,6 +69,15 @@ class AssemblyConfig:
     level_min_face: float = 0.005
     """Only hull faces of at least this fraction of the hull's area count as faces to lay an object
     on: the facets of a tessellated sphere do not (it rolls over them)."""
+    foot_max: float = 0.5
+    """An object on the ground whose centre of mass is outside its contact with it (a hidden bottom
+    filled down to the wrong plane, resting on a stray lump) gets a flat foot filling the space under
+    it, up to this fraction of its height; 0 adds none (extension, see :mod:`ovow.physics.foot`).
+    Half: a taller foot would be more invented than observed."""
+    foot_tilt_deg: float = 10.0
+    """... when its support polygon does not hold the centre of mass through a tilt of this much (the
+    margin is the centre's height times its tangent): a polygon that holds it by a millimetre is a
+    knife edge (a ridge under a rounded bottom), which the simulator's contact compliance tips over."""
     ground: str = "auto"
     """'auto': RANSAC on the cloud (or the objects' points when none is given); 'scene': keep scene.ground."""
     seed: int = 0
@@ -80,7 +89,7 @@ class AssemblyConfig:
             if not 0.0 < getattr(self, name) <= 1.0:
                 problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
         for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "smooth_lambda", "max_camera_roll_deg",
-                     "level_tilt_deg", "level_min_tilt_deg", "level_min_face"):
+                     "level_tilt_deg", "level_min_tilt_deg", "level_min_face", "foot_max", "foot_tilt_deg"):
             if not getattr(self, name) >= 0.0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("n_plane", "n_asm", "ransac_iterations", "ransac_points"):

@@ -158,6 +158,9 @@ class Settled:
     """signed gap to the support before any correction (m); negative = penetration"""
     contact: bool
     """whether it ends within eps of its support (False: still floating, e.g. in flight)"""
+    room: float = 0.0
+    """how far (m) it could be lowered from where it was found (first pass) before coming within eps of
+    anything under it: its support, or any surface under any of its points on a drop to the ground"""
 
 
 def bottom_indices(z: np.ndarray, p_bot: float) -> np.ndarray:
@@ -183,7 +186,7 @@ def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: flo
     body's upward-facing surface (normal z >= ``min_normal_z``) by its horizontal position,
     and each bottom point is measured vertically to the tangent plane of the surface points
     within ``spacing`` of it in plan: directly under it (a mug next to a plate is not on
-    the plate), the highest where several are. Gaps count within ``radius`` (above or
+    the plate), the highest where several are, and never above the highest of those points. Gaps count within ``radius`` (above or
     inside), and only when the bottom's centre is over the body too (the rim of an object
     standing beside a thin one is not carried by it; an object whose centre is not over a
     support would tip off it). ``inf`` when the body gives no support.
@@ -204,6 +207,10 @@ def support_gap(bottom: np.ndarray, body: Body, radius: float, min_normal_z: flo
     p, n = points[nn], normals[nn]  # (B, k, 3)
     # height of each neighbour's tangent plane at the bottom point's (x, y)
     h = p[..., 2] + body.dz - (n[..., 0] * (bottom[:, None, 0] - p[..., 0]) + n[..., 1] * (bottom[:, None, 1] - p[..., 1])) / n[..., 2]
+    # no higher than the highest neighbour: a steep facet's plane (normal z down to min_normal_z)
+    # carried a spacing sideways rises above the surface it belongs to (by up to 1.7 spacings at
+    # 60 deg; 8 mm under a can on a board sampled 13 mm apart), and the object would float over it
+    h = np.minimum(h, np.where(found, p[..., 2], -np.inf).max(axis=1, keepdims=True) + body.dz)
     top = np.where(found, h, -np.inf).max(axis=1)
     gap = bottom[:, 2] - top  # +inf where nothing is under the point
     centre = np.argmin(np.linalg.norm(bottom[:, :2] - bottom[:, :2].mean(axis=0), axis=1))
@@ -258,6 +265,7 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
     """
     out: list[Settled | None] = [None] * len(bodies)
     first_gap = [np.nan] * len(bodies)
+    room = [np.nan] * len(bodies)
     for _ in range(n_asm):
         zs = [b.z() for b in bodies]
         bottoms = [bottom_indices(z, p_bot) for z in zs]
@@ -273,18 +281,20 @@ def settle_frame(bodies: list[Body], *, p_bot: float, eps: float, tau: float, n_
                     gap = support_gap(bottom, other, radius, min_normal_z)
                     if gap < d_min:
                         d_min, support = gap, other.label
-                if np.isnan(first_gap[i]):
-                    first_gap[i] = d_min
-                before = body.dz
-                step = correction(d_min, eps, body.cap)
-                if step < 0 and support == "ground" and settled:
+                free = d_min - eps
+                if free > 0 and support == "ground" and settled:
                     # a drop to the ground stops at any surface under the object, not only under its bottom set
                     every = body.world(np.arange(len(body.cloud.points)))
-                    below = min(clearance_below(every, other, min_normal_z) for other in settled)
-                    step = max(step, min(0.0, eps - below))
+                    free = min(free, min(clearance_below(every, other, min_normal_z) for other in settled) - eps)
+                if np.isnan(first_gap[i]):
+                    first_gap[i], room[i] = d_min, free
+                before = body.dz
+                step = correction(d_min, eps, body.cap)
+                if step < 0:
+                    step = max(step, -max(0.0, free))
                 body.dz += step
                 contact = d_min + step <= eps * (1 + 1e-9)
-                out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i], contact)
+                out[i] = Settled(body.dz, before - (d_min + eps), support, first_gap[i], contact, room[i])
             settled.append(body)
     return out
 

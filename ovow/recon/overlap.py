@@ -34,6 +34,7 @@ import numpy as np
 
 from ovow.errors import require
 from ovow.scene import Ground, Instance, Mesh, Motion
+from ovow.solids import intersection
 
 
 @dataclass(frozen=True)
@@ -54,10 +55,6 @@ class OverlapConfig:
 
 def _world(inst: Instance) -> np.ndarray:
     return inst.world_vertices(0)
-
-
-def _manifold(manifold3d, vertices: np.ndarray, faces: np.ndarray):
-    return manifold3d.Manifold(manifold3d.Mesh(vertices.astype(np.float32), faces.astype(np.uint32)))
 
 
 def _colours(old: Instance, new_world: np.ndarray) -> np.ndarray | None:
@@ -174,9 +171,7 @@ def resolve_overlaps(
             wi, wj = _world(out[i]), _world(out[j])
             if (wi.max(0) < wj.min(0)).any() or (wj.max(0) < wi.min(0)).any():
                 continue  # boxes apart: nothing shared
-            mi = _manifold(manifold3d, wi, out[i].mesh.faces)
-            mj = _manifold(manifold3d, wj, out[j].mesh.faces)
-            shared = mi ^ mj
+            mi, mj, shared = intersection(wi, out[i].mesh.faces, wj, out[j].mesh.faces, "overlap removal")
             volume = shared.volume()
             if volume <= config.min_shared * min(mi.volume(), mj.volume()):
                 continue
