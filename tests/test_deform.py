@@ -80,6 +80,23 @@ def test_squashed_ball_is_tracked_within_a_centimetre():
         assert frame_mesh.watertight and frame_mesh.volume > 0
 
 
+def test_volume_term_keeps_the_unseen_side_of_a_squashed_ball():
+    """Without the volume term the hidden back of the ball follows the flattened top; with it, it bulges."""
+    seq, camera, masks, gt, faces = _sequence(9)
+    mid = len(gt) // 2
+    true_ratio = Mesh(gt[mid], faces).volume / Mesh(gt[0], faces).volume  # 0.91: the squash bulges sideways
+
+    def ratio_error(config):
+        centre = gt[0].mean(axis=0)
+        template = Mesh(gt[0] - centre, faces)
+        result = track_deformable(seq, camera, masks, template, 0, make_pose(t=centre), support=Ground(), config=config)
+        return abs(template.with_vertices(result.vertices[mid]).volume / template.volume - true_ratio)
+
+    with_term, without = ratio_error(DeformConfig()), ratio_error(DeformConfig(w_volume=0.0))
+    # measured: 0.057 with the term, 0.111 without (the true ratio is 0.91)
+    assert with_term < 0.08 and with_term < 0.6 * without, (with_term, without)
+
+
 def test_rigid_motion_goes_to_the_pose_not_the_shape():
     seq, camera, masks, gt, faces = _sequence(8, deform=False)
     template, result, err = _track(seq, camera, masks, gt, faces)

@@ -14,10 +14,10 @@ from ovow.synth import SynthConfig, generate
 
 @pytest.fixture(scope="module")
 def slab(tmp_path_factory):
-    """A soft slab dropped across a block (16 frames, 128 px) and its reconstruction with the given masks."""
+    """A soft slab settled across a block and bent by a lifter (32 frames, 128 px: a shorter clip lifts too little), reconstructed with the given masks."""
     root = tmp_path_factory.mktemp("slab")
-    seq = generate(root / "seq", SynthConfig(seed=0, motion="deformable", deformable="slab", n_frames=16, size=128,
-                                             n_objects=2))
+    seq = generate(root / "seq", SynthConfig(seed=0, motion="deformable", deformable="slab", n_frames=32, size=128,
+                                             n_objects=3))
     scene = ovow.reconstruct(seq, cache=False)
     return seq, scene
 
@@ -26,19 +26,23 @@ def test_slab_is_one_deformable_instance_watertight_every_frame(slab):
     seq, scene = slab
     gt = ovow.load(seq / "gt")
     motions = sorted(str(i.motion) for i in scene.instances)
-    assert motions == sorted(str(i.motion) for i in gt.instances) == ["deformable", "static"]
+    assert sorted(str(i.motion) for i in gt.instances) == ["deformable", "rigid", "static"]
+    # at 128 px the 2 cm lifter under the slab's end may be lost; the slab and its block are not
+    assert motions.count("deformable") == 1 and "static" in motions
     (soft,) = [i for i in scene.instances if i.motion == Motion.DEFORMABLE]
     T, V = scene.n_frames, len(soft.mesh.vertices)
     assert soft.vertices.shape == (T, V, 3)
     for t in range(T):
         frame = soft.mesh.with_vertices(soft.vertices[t])
         assert frame.watertight and frame.volume > 0, f"frame {t}"
-    # the shape really changes (the ends sag), and it follows the ground truth's bending
+    # the shape really changes (the lifted end flattens the sag), and it follows the ground truth's bending
     world = np.stack([scene.world_vertices(soft.label, t) for t in range(T)])
     truth = [i for i in gt.instances if i.motion == Motion.DEFORMABLE][0]
-    sag_pred = np.ptp(world[-1, :, 2]) - np.ptp(world[0, :, 2])
-    sag_true = np.ptp(truth.vertices[-1, :, 2]) - np.ptp(truth.vertices[0, :, 2])
-    assert sag_true > 0.02 and abs(sag_pred - sag_true) < 0.5 * sag_true
+    height_true = np.ptp(truth.vertices[..., 2], axis=1)
+    bent = int(np.argmax(np.abs(height_true - height_true[0])))
+    bend_true = height_true[bent] - height_true[0]
+    bend_pred = np.ptp(world[bent, :, 2]) - np.ptp(world[0, :, 2])
+    assert abs(bend_true) > 0.005 and abs(bend_pred - bend_true) < 0.5 * abs(bend_true)
 
 
 def test_deformable_exports_flex_and_time_sampled_points(slab, tmp_path):
@@ -84,3 +88,36 @@ def test_shape_change_is_measured_both_ways():
     ev = measure_motion(poses, np.full(T, 0.001), shape_residual=(grown, free), config=MotionConfig())
     assert ev.motion == Motion.DEFORMABLE
     assert measure_motion(poses, np.full(T, 0.001), shape_residual=(distance, free)).motion == Motion.STATIC
+
+
+def test_flex_is_unstrained_at_the_start_frame(tmp_path):
+    """The flex's rest shape is the surface at the model's start frame, not the tracker's template."""
+    import mujoco
+    import trimesh
+
+    from ovow.export.mjcf import build_spec
+    from ovow.scene import Camera, Instance, Mesh, Scene
+    from ovow.synth.toy import look_at
+
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    scales = np.array([[1.0, 1.0, 0.9], [1.0, 1.0, 1.0], [1.1, 1.1, 0.8]])  # frame 0 is not the template (frame 1)
+    frames = np.stack([ball.vertices * s for s in scales])
+    poses = np.stack([make_pose(t=[0, 0, 0.05 * s[2] + 0.001]) for s in scales])
+    soft = Instance("ball_0", Motion.DEFORMABLE, Mesh(frames[1], ball.faces), poses, vertices=frames, mass=0.1)
+    K = np.array([[80.0, 0, 31.5], [0, 80.0, 31.5], [0, 0, 1]])
+    scene = Scene((soft,), Camera.static(K, 3, 64, 64, world_to_camera=look_at([0, -0.5, 0.3], [0, 0, 0.05])))
+    for frame in (0, 2):
+        spec, _ = build_spec(scene, frame=frame, cache_dir=tmp_path)
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        for t in range(3):
+            mujoco.mj_resetDataKeyframe(model, data, t)
+            mujoco.mj_forward(model, data)
+            flex_q = data.qpos  # the flex's slide joints: its mocap parent has none
+            if t == frame:
+                np.testing.assert_allclose(flex_q, 0.0, atol=1e-4)  # no strain to spring back from (microns: tets vs grid)
+            else:
+                assert np.abs(flex_q).max() > 1e-3
+            # every keyframe still reproduces its frame's surface (an affine squash is exact)
+            lo = data.flexvert_xpos[:, 2].min()
+            assert lo == pytest.approx((frames[t][:, 2] + poses[t][2, 3]).min(), abs=2e-3)

@@ -208,10 +208,19 @@ def test_deformable_surface_keeps_topology_and_deforms(kind):
     assert str(soft.motion) == "deformable" and soft.mesh.watertight and soft.mesh.volume > 0
     assert soft.vertices.shape == (30, len(soft.mesh.vertices), 3)
     # non-rigid change: pairwise distances between vertices change by more than a centimetre
-    first, last = soft.vertices[0], soft.vertices[-1] if kind != "ball" else soft.vertices[15]
-    idx = np.random.default_rng(0).integers(0, len(first), (200, 2))
-    change = np.abs(np.linalg.norm(first[idx[:, 0]] - first[idx[:, 1]], axis=1) - np.linalg.norm(last[idx[:, 0]] - last[idx[:, 1]], axis=1))
-    assert change.max() > 0.01
+    if kind == "slab":
+        # a bend keeps distances along the slab: measure what no rigid motion of frame 0 explains
+        from ovow.recon.geometry import kabsch
+
+        fits = [kabsch(soft.vertices[0], v) for v in soft.vertices]
+        off = [np.linalg.norm(soft.vertices[0] @ T[:3, :3].T + T[:3, 3] - v, axis=1).max() for T, v in zip(fits, soft.vertices)]
+        assert max(off) > 0.005
+    else:
+        # the ball's bar goes back; the sponge stays pushed
+        first, last = soft.vertices[0], soft.vertices[-1] if kind == "sponge" else soft.vertices[15]
+        idx = np.random.default_rng(0).integers(0, len(first), (200, 2))
+        change = np.abs(np.linalg.norm(first[idx[:, 0]] - first[idx[:, 1]], axis=1) - np.linalg.norm(last[idx[:, 0]] - last[idx[:, 1]], axis=1))
+        assert change.max() > 0.01
     assert soft.world_vertices(29)[:, 2].min() > -2e-3  # does not sink into the ground
     assert len(scene.instances) == 3
 

@@ -69,6 +69,8 @@ class Suite:
     layouts: tuple[str, ...] = ("spread",)
     #: cameras cycled over the scenes (a moving camera tests odometry)
     cameras: tuple[str, ...] = ("static",)
+    #: soft objects cycled over deformable scenes (None: the scene draws one), so every kind is tested equally
+    deformables: tuple[str, ...] | None = None
 
     def synth_config(self, seed: int, motion: str):
         """The :class:`~ovow.synth.SynthConfig` of scene ``seed``: layout and camera cycle with the seed."""
@@ -82,6 +84,7 @@ class Suite:
             n_objects=self.n_objects,
             layout=self.layouts[seed % len(self.layouts)],
             camera=self.cameras[(seed // len(self.layouts)) % len(self.cameras)],
+            deformable=self.deformables[seed % len(self.deformables)] if motion == "deformable" and self.deformables else None,
         )
 
 
@@ -93,7 +96,7 @@ SUITES: dict[str, Suite] = {
     "quick": Suite("quick", 10, ("static", "rigid"), n_frames=16, size=128),
     "3d": Suite("3d", 120, ("static",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
     "4d": Suite("4d", 120, ("rigid",), n_frames=108, size=512, layouts=_LAYOUTS, cameras=("static", "arc")),
-    "deformable": Suite("deformable", 10, ("deformable",), n_frames=108, size=512),
+    "deformable": Suite("deformable", 10, ("deformable",), n_frames=108, size=512, deformables=("ball", "slab", "sponge")),
 }
 
 

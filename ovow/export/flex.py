@@ -17,7 +17,9 @@ Degrees of freedom (:attr:`FlexConfig.dof`, MuJoCo 4 measurements in PLATFORM.md
 - ``"quadratic"``: a ``(2c+1)^3`` grid (375 dofs for c = 2): curved deformation modes
   too, several times slower than trilinear and needing a smaller time step.
 
-Recorded deformation: the node displacements that best reproduce each frame's surface
+Rest shape: the surface at the frame the model starts from (:func:`rest_shape`), so a run
+from that frame starts unstrained. Recorded deformation: the node displacements that best
+reproduce each frame's surface
 (least squares on the interpolation weights, exact for any affine deformation) go into
 the keyframes, and the exact per-frame vertices are written to ``deformation.npz``
 beside ``scene.xml``, named by ``<custom><text name="ovow_deformation">``.
@@ -179,16 +181,32 @@ def node_grid(lo: np.ndarray, hi: np.ndarray, config: FlexConfig) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-def node_displacements(instance: Instance, points: np.ndarray, config: FlexConfig) -> np.ndarray:
+def rest_shape(instance: Instance, frame: int) -> Mesh:
+    """The flex's stress-free shape: the instance's surface at ``frame``, the frame the model starts from.
+
+    A model starts at rest from a video frame (``ovow verify``); with the template (the shape at
+    the tracker's anchor) as the rest shape instead, the flex would start strained by the
+    shape change between anchor and start frame (tracking noise on a still object, or a real
+    squash) and spring back against its neighbours: a reconstructed sponge 3 mm off its
+    template toppled the wall beside it.
+    """
+    if instance.vertices is None:
+        return instance.mesh
+    return instance.mesh.with_vertices(instance.vertices[frame])
+
+
+def node_displacements(instance: Instance, points: np.ndarray, config: FlexConfig, rest: np.ndarray | None = None) -> np.ndarray:
     """(T, N, 3) node displacements (object frame, metres) that reproduce each frame's surface.
 
-    Least squares of the interpolated template surface against ``instance.vertices[t]``,
-    solved as a global affine fit plus the minimum-norm correction, so nodes that no
-    surface vertex constrains follow the affine part (and affine deformations are exact).
+    ``points`` are the flex's tetrahedra points, ``rest`` (V, 3) the surface they were made
+    from (:func:`rest_shape`; None: the template ``instance.mesh``). Least squares of the
+    interpolated rest surface against ``instance.vertices[t]``, solved as a global affine fit
+    plus the minimum-norm correction, so nodes that no surface vertex constrains follow the
+    affine part (and affine deformations are exact).
     """
     lo, hi = points.min(axis=0), points.max(axis=0)
     nodes = node_grid(lo, hi, config)
-    template = instance.mesh.vertices
+    template = instance.mesh.vertices if rest is None else rest
     W = interpolation_weights(template, lo, hi, config)
     W_pinv = np.linalg.pinv(W)
     X = np.hstack([template, np.ones((len(template), 1))])

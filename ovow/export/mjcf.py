@@ -318,7 +318,7 @@ def build_spec(
     """
     from ovow._mujoco import import_mujoco
     from ovow.export.collision import collision_report, resolve_cache_dir, scene_hulls
-    from ovow.export.flex import tetrahedralize
+    from ovow.export.flex import rest_shape, tetrahedralize
     from ovow.export.materials import base_rgba
 
     mujoco = import_mujoco()
@@ -380,16 +380,17 @@ def build_spec(
 
     report: dict = {"names": dict(sorted(names.items())), "frame": frame, "mass": {}, "deformables": {}, "warnings": []}
     deformation: dict[str, np.ndarray] = {}
-    flex_nodes: dict[str, np.ndarray] = {}  # body name -> tet points (N, 3), object frame
+    flex_nodes: dict[str, tuple] = {}  # body name -> (tet points (N, 3), rest surface (V, 3)), object frame
     for inst in scene.instances:
         name = names[inst.label]
         rgba = base_rgba(inst.mesh)
         material = spec.add_material(name=f"{name}_material", rgba=rgba.tolist())
         if inst.motion == Motion.DEFORMABLE:
-            points, tets = tetrahedralize(inst.mesh, edge_length_fac=config.flex.edge_length_fac, cache_dir=cache)
+            rest = rest_shape(inst, frame)  # unstrained at the start frame
+            points, tets = tetrahedralize(rest, edge_length_fac=config.flex.edge_length_fac, cache_dir=cache)
             _add_deformable(spec, inst, name, frame, points, tets, material, config)
             deformation[name] = inst.vertices
-            flex_nodes[name] = points
+            flex_nodes[name] = (points, rest.vertices)
             report["mass"][inst.label] = inst.effective_mass()
             report["deformables"][inst.label] = {
                 "flex": name,
@@ -455,7 +456,8 @@ def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, con
             mid = model.body_mocapid[bid]
             mpos[:, mid] = inst.poses[:, :3, 3]
             mquat[:, mid] = _quat_wxyz(inst.poses[:, :3, :3])
-            disp = node_displacements(inst, flex_nodes[name], config.flex)
+            points, rest = flex_nodes[name]
+            disp = node_displacements(inst, points, config.flex, rest=rest)
             vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if T > 1 else np.zeros_like(disp)
             fid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, name)
             adr0 = model.flex_nodeadr[fid]

@@ -14,8 +14,11 @@ Method (embedded deformation, fitted with torch autograd on the CPU):
    points of the new frame. Each outer iteration fixes correspondences (ICP style):
    observed point -> nearest deformed vertex (point-to-plane, robustly truncated) and
    camera-facing vertex -> nearest observed point; the inner L-BFGS minimises
-   ``data + w_smooth * graph Laplacian(offsets) + w_temporal * |offsets|^2``.
-   The Laplacian regulariser is what carries the unseen side along with the seen one.
+   ``data + w_smooth * graph Laplacian(offsets) + w_temporal * |offsets|^2 + w_volume * shift^2``.
+   The Laplacian regulariser is what carries the unseen side along with the seen one; the
+   volume term (``shift`` = volume change over surface area, on a decimated copy of the
+   surface) makes a squashed object bulge where the camera does not see, instead of
+   flattening there too.
 3. The rigid part is split off by a Kabsch fit of the template to the deformed world
    vertices, so ``poses[t]`` carries the global trajectory and ``vertices[t]`` (object
    frame) only the shape change, with one topology for every frame.
@@ -54,6 +57,12 @@ class DeformConfig:
     contact_band: float = 0.005  #: template vertices this close (m) to the support are its contact patch
     sink_band: float = 0.02  #: m; vertices this close to the support are kept from sinking below it
     min_points: int = 50  #: below this many observed points a frame keeps the previous shape
+    #: weight of the volume kept near the template's, as the mean surface shift (m) that would make the
+    #: change: the data term sees one side only, and with nothing holding the volume the unseen side of a
+    #: squashed ball follows the flattened top instead of bulging out (it lost ~20 % more volume than the truth).
+    #: 4 measured best of 0, 1, 4 (deformable suite seed 3, ball, Chamfer 0.87 -> 0.39 cm^2; a sponge 0.37 -> 0.34)
+    w_volume: float = 4.0
+    volume_faces: int = 400  #: triangles of the decimated surface the volume is measured on (speed)
 
 
 @dataclass(frozen=True)
@@ -83,24 +92,46 @@ def _farthest_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return chosen
 
 
+def _blend(tree, spacing: float, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices and normalised Gaussian weights (P, k) of the ``k`` nodes nearest each of ``points``."""
+    dist, idx = tree.query(points, k=k)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    w = np.exp(-((dist / (1.5 * spacing)) ** 2))
+    return idx, w / w.sum(axis=1, keepdims=True)
+
+
 def _node_graph(vertices: np.ndarray, cfg: DeformConfig):
-    """Node positions (N, 3), vertex->node indices and weights (V, k), node-node edges (E, 2)."""
+    """Node positions (N, 3), vertex->node indices and weights (V, k), node-node edges (E, 2), node tree and spacing."""
     from scipy.spatial import cKDTree
 
     nodes = vertices[_farthest_points(vertices, cfg.n_nodes)]
     tree = cKDTree(nodes)
     k = min(cfg.k_nodes, len(nodes))
-    dist, idx = tree.query(vertices, k=k)
-    dist, idx = dist.reshape(len(vertices), k), idx.reshape(len(vertices), k)
     # influence radius: the spacing of the nodes, so neighbouring nodes blend smoothly
     spacing = np.median(tree.query(nodes, k=2)[0][:, 1]) if len(nodes) > 1 else 1.0
-    w = np.exp(-((dist / (1.5 * spacing)) ** 2))
-    w /= w.sum(axis=1, keepdims=True)
+    idx, w = _blend(tree, spacing, vertices, k)
     kn = min(8, len(nodes))
     _, nbr = tree.query(nodes, k=kn)
     nbr = nbr.reshape(len(nodes), kn)
     edges = np.stack([np.repeat(np.arange(len(nodes)), kn - 1), nbr[:, 1:].ravel()], axis=1)
-    return nodes, idx, w, edges
+    return nodes, idx, w, edges, tree, spacing
+
+
+def _coarse_surface(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A decimated copy (vertices, faces) of the surface, for a cheap volume (Open3D quadric decimation)."""
+    import open3d as o3d
+
+    if len(faces) <= n_faces:
+        return vertices, faces
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
+    small = mesh.simplify_quadric_decimation(n_faces)
+    return np.asarray(small.vertices, np.float64), np.asarray(small.triangles, np.int64)
+
+
+def _volume(vertices, faces):
+    """Signed enclosed volume of a closed triangle mesh (torch)."""
+    tri = vertices[faces]
+    return (tri[:, 0] * tri[:, 1].cross(tri[:, 2], dim=1)).sum() / 6.0
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -136,7 +167,7 @@ class _Graph:
     def __init__(self, rest: np.ndarray, faces: np.ndarray, cfg: DeformConfig):
         import torch
 
-        nodes, nodes_idx, weights, edges = _node_graph(rest, cfg)
+        nodes, nodes_idx, weights, edges, tree, spacing = _node_graph(rest, cfg)
         self.rest = torch.from_numpy(rest.copy())
         self.g = torch.from_numpy(nodes.copy())
         # x_v = sum_k w_vk (R_k (rest_v - g_k) + g_k + t_k) = (sum_k w_vk R_k) rest_v + sum_k w_vk (g_k + t_k - R_k g_k):
@@ -146,10 +177,33 @@ class _Graph:
         self.e = torch.from_numpy(edges)
         self.faces = faces
         self.n_nodes = len(nodes)
+        # the volume is measured on a decimated surface that the graph moves like the full one
+        coarse, coarse_faces = _coarse_surface(rest, faces, cfg.volume_faces)
+        c_idx, c_w = _blend(tree, spacing, coarse, nodes_idx.shape[1])
+        self.coarse = (torch.from_numpy(c_idx), torch.from_numpy(c_w), torch.from_numpy(coarse))
+        self.coarse_faces = torch.from_numpy(coarse_faces)
+        self.volume0 = float(_volume(self.coarse[2], self.coarse_faces))
+        tri = coarse[coarse_faces]
+        self.area0 = float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2.0)
 
-    def subset(self, rows):
-        """Blend weights and rest positions of the vertices ``rows`` (S,), for :meth:`deform`."""
-        return self.idx[rows], self.w[rows], self.rest[rows]
+    def volume_shift(self, coarse):
+        """(V - V0) / A0: the mean surface shift (m) that makes the coarse surface's volume change.
+
+        ``coarse`` are the deformed positions of the decimated surface's vertices.
+        """
+        return (_volume(coarse, self.coarse_faces) - self.volume0) / self.area0
+
+    def subset(self, rows, coarse: bool = False):
+        """Blend weights and rest positions of the vertices ``rows`` (S,), for :meth:`deform`.
+
+        With ``coarse`` the decimated surface's vertices follow the rows (one deform call for both).
+        """
+        import torch
+
+        idx, w, rest = self.idx[rows], self.w[rows], self.rest[rows]
+        if not coarse:
+            return idx, w, rest
+        return tuple(torch.cat([a, b]) for a, b in zip((idx, w, rest), self.coarse))
 
     def deform(self, rot, trans, subset=None):
         """World vertices (all, or a :meth:`subset`) for node rotations (N, 3) axis-angle and translations (N, 3)."""
@@ -189,6 +243,7 @@ def _fit_frame(graph, state, points, cam_center, cfg, support=None, contact=None
         n_sup = torch.tensor(support[0], dtype=torch.float64)
         d_sup = float(support[1])
     opt = torch.optim.LBFGS([rot, trans], max_iter=cfg.inner_iterations, line_search_fn="strong_wolfe")
+    use_volume = cfg.w_volume > 0
     for _ in range(cfg.outer_iterations):
         with torch.no_grad():
             cur = graph.deform(rot, trans).numpy()
@@ -212,17 +267,22 @@ def _fit_frame(graph, state, points, cam_center, cfg, support=None, contact=None
             used += [np.asarray(contact, np.int64), np.flatnonzero(cur @ support[0] + support[1] < cfg.sink_band)]
         rows = np.unique(np.concatenate(used)) if sum(map(len, used)) else np.zeros(1, np.int64)
         at = lambda ids, rows=rows: torch.from_numpy(np.searchsorted(rows, np.asarray(ids, np.int64)))  # noqa: E731
-        terms = dict(subset=graph.subset(torch.from_numpy(rows)), points=p_keep, normals=n_keep, near=at(vi[keep]),
+        terms = dict(subset=graph.subset(torch.from_numpy(rows), coarse=use_volume), n_rows=len(rows), points=p_keep,
+                     normals=n_keep, near=at(vi[keep]),
                      n_data=n_data, visible=at(np.flatnonzero(facing)[close]), targets=target_t, n_vis=n_vis,
                      contact=at(contact if contact is not None else []))
 
         def closure(terms=terms):
             opt.zero_grad()
             x = graph.deform(rot, trans, terms["subset"])
+            if use_volume:  # the coarse surface rides at the end of the subset
+                x, coarse = x[: terms["n_rows"]], x[terms["n_rows"] :]
             plane = ((terms["points"] - x[terms["near"]]) * terms["normals"]).sum(dim=1)
             loss = (plane**2).sum() / terms["n_data"]
             loss = loss + cfg.w_model_to_data * ((x[terms["visible"]] - terms["targets"]) ** 2).sum() / terms["n_vis"]
             loss = loss + cfg.w_smooth * graph.regulariser(rot, trans)
+            if use_volume:
+                loss = loss + cfg.w_volume * graph.volume_shift(coarse) ** 2
             loss = loss + cfg.w_temporal * (((trans - prev_trans) ** 2).sum()
                                             + cfg.w_temporal_rotation * ((rot - prev_rot) ** 2).sum()) / graph.n_nodes
             if support is not None:

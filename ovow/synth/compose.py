@@ -69,7 +69,7 @@ def compose(config: SynthConfig) -> Scene:
                 f"the {kind} set-up has {1 + N_PARTS[kind]} objects (the soft {kind} and what deforms it) but the scene "
                 f"may hold {n}; ask for more objects (--objects {1 + N_PARTS[kind]}-5) or another deformable"
             )
-        setup = build_setup(kind, rng, T)
+        setup = build_setup(kind, rng, T, config.fps)
     n_library = n - (0 if setup is None else 1 + len(setup.parts))
     with stage("synth: compose and settle"):
         assets = _draw_assets(n_library, config, rng, colours) if n_library else []

@@ -1,4 +1,4 @@
-"""Soft objects simulated as MuJoCo flexes: a squashed ball, a slab bending over a block, a pushed sponge.
+"""Soft objects simulated as MuJoCo flexes: a squashed ball, a slab on a block bent by a lifter, a pushed sponge.
 
 The soft body is a volumetric flex (dim 3, tetrahedra) with ``dof="trilinear"``: its
 vertices follow a coarse interpolation grid, ~60x faster than one body per vertex (see
@@ -22,12 +22,23 @@ from ovow.scene import Instance, Mesh, Motion, edges_watertight, make_pose
 from ovow.synth.sim import SOLREF, _mujoco, add_ground, add_mesh_body, compile_spec
 
 #: soft material: Young's modulus (Pa) and Poisson ratio, a foam-like solid
-YOUNG = {"ball": 3e4, "slab": 1e4, "sponge": 2e4}
+YOUNG = {"ball": 3e4, "slab": 3e4, "sponge": 2e4}
 POISSON = 0.3
-#: simulated time (s) the soft object rests before recording starts (not for the slab: its drop is the motion)
+#: simulated time (s) the soft object rests before recording starts, so frame 0 is at rest
 PRE_ROLL = 0.3
-#: rigid parts each set-up adds to the scene (ball: plate; slab: block; sponge: wall and pusher)
-N_PARTS = {"ball": 1, "slab": 1, "sponge": 2}
+#: the slab drops onto its block and its ends swing before they settle: a longer rest
+SLAB_PRE_ROLL = 1.5
+#: height (m) of the bar that lifts the slab's end; lower than the settled end so they do not touch at frame 0
+LIFTER_HEIGHT = 0.015
+#: m/s: the lifter's mean speed at most (a faster lift throws the slab's end up instead of bending it)
+LIFTER_SPEED = 0.2
+#: gap (m) between the ball's top (before it settles) and the squashing bar at frame 0. The bar is kinematic,
+#: so from frame 0 ``ovow verify`` drops it onto the ball (2-3 cm): not at rest. Closer is worse for what is
+#: measured (suite seed 3): a bar 6 mm above hides the top from the template (Chamfer 0.23 vs 0.14 cm^2) and the
+#: reconstructed bar tips over on the ball in verify (52 deg); 1 mm: Chamfer 0.88 cm^2, the bar rolls off
+PLATE_GAP = 0.02
+#: rigid parts each set-up adds to the scene (ball: plate; slab: block and lifter; sponge: wall and pusher)
+N_PARTS = {"ball": 1, "slab": 2, "sponge": 2}
 
 
 @dataclass
@@ -85,7 +96,7 @@ def _poses(track: np.ndarray) -> np.ndarray:
     return np.stack([make_pose(t=p) for p in track])
 
 
-def build_setup(kind: str, rng: np.random.Generator, n_frames: int) -> Setup:
+def build_setup(kind: str, rng: np.random.Generator, n_frames: int, fps: float = 30.0) -> Setup:
     """Geometry and kinematics of one deformable set-up (``ball`` | ``slab`` | ``sponge``)."""
     import trimesh
     from scipy.spatial import Delaunay
@@ -104,12 +115,16 @@ def build_setup(kind: str, rng: np.random.Generator, n_frames: int) -> Setup:
         # a bar along X, narrow in Y: the camera looks from -Y (compose.py), so the ball's
         # sides stay in view under it (a square plate 3r wide hid the ball at 35 deg elevation)
         half = np.array([1.5 * r, 0.35 * r, 0.008])
+        # the bar starts above the ball's top (PLATE_GAP), comes down and goes back
         top = 2 * r + 0.002
-        track = _track(n_frames, [0, 0, top + 0.02 + half[2]], [0, 0, 0.6 * 2 * r + half[2]], 0.15, 0.55, back=0.7)
+        track = _track(n_frames, [0, 0, top + PLATE_GAP + half[2]], [0, 0, 0.6 * 2 * r + half[2]], 0.15, 0.55, back=0.7)
         plate = Part("plate", _box(2 * half), _poses(track), moving=True)
         return Setup(kind, _flexcomp(kind, body, (0, 0, r + 0.002)), 0.3 * r / 0.05, [plate], radius=1.6 * r)
     if kind == "slab":
-        # a soft bar dropped across a narrow block: its ends sag under gravity
+        # a soft bar settled across a narrow block (its ends sag), then bent: a bar lying on the
+        # ground under one end rises, lifts that end above level and lowers again. Every part is at
+        # rest at frame 0 (the lifter lies on the ground, the slab has settled), so the first frame
+        # is a physically valid start (``ovow verify``)
         length, width, thick = rng.uniform(0.22, 0.3), rng.uniform(0.05, 0.07), 0.02
         block = np.array([0.05, width + 0.04, rng.uniform(0.05, 0.07)])
         count = (14, 4, 3)
@@ -117,8 +132,16 @@ def build_setup(kind: str, rng: np.random.Generator, n_frames: int) -> Setup:
         body = (f'type="grid" cellcount="4 1 1" mass="0.15" count="{count[0]} {count[1]} {count[2]}" '
                 f'spacing="{spacing[0]:.6f} {spacing[1]:.6f} {spacing[2]:.6f}"')
         support = Part("block", _box(block), _poses(np.tile([0, 0, block[2] / 2], (n_frames, 1))), moving=False)
+        lifter_size = np.array([0.02, width + 0.04, LIFTER_HEIGHT])
+        x = 0.5 * length - 0.025  # under the end, inside it so the lifted end cannot slip off
+        # the lifter's top rises from the ground to just above the block's top: the end bends up past level,
+        # no faster than LIFTER_SPEED (a short clip lifts less: 16 frames at full height, 0.27 m/s, flung the slab 20 cm up)
+        rise = block[2] + 0.01 - LIFTER_HEIGHT
+        rise = min(rise, LIFTER_SPEED * 0.35 * n_frames / fps)
+        track = _track(n_frames, [x, 0, LIFTER_HEIGHT / 2], [x, 0, LIFTER_HEIGHT / 2 + rise], 0.1, 0.45, back=0.6)
+        lifter = Part("lifter", _box(lifter_size), _poses(track), moving=True)
         pos = (0, 0, block[2] + thick / 2 + 0.003)
-        return Setup(kind, _flexcomp(kind, body, pos), 0.15, [support], radius=0.55 * length, pre_roll=0.0)
+        return Setup(kind, _flexcomp(kind, body, pos), 0.15, [support, lifter], radius=0.55 * length, pre_roll=SLAB_PRE_ROLL)
     # a soft cube pushed by a sliding block against a fixed wall
     a = rng.uniform(0.07, 0.1)
     count, step = 6, a / 5
