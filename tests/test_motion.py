@@ -11,8 +11,11 @@ from ovow.scene import Motion, make_pose
 SIZE = 120
 
 
-def _ball_video(n_frames: int, squash: float):
-    """A ball squashed in place by up to ``squash`` (0: rigid), a static camera, depth and masks."""
+def _ball_video(n_frames: int, squash: float, background: float = 0.0):
+    """A ball squashed in place by up to ``squash`` (0: rigid), a static camera, depth and masks.
+
+    background : depth (m) where the ball is not (0: no reading)
+    """
     import trimesh
 
     from ovow.io.sequence import ArraySequence
@@ -26,7 +29,8 @@ def _ball_video(n_frames: int, squash: float):
     K = np.array([[f, 0, (SIZE - 1) / 2], [0, f, (SIZE - 1) / 2], [0, 0, 1.0]])
     E = look_at([0.05, -0.35, 0.3], [0.0, 0, 0.05])
     rendered = [_render(v, ball.faces, K, E) for v in gt]
-    seq = ArraySequence(np.zeros((n_frames, SIZE, SIZE, 3), np.uint8), np.array([d for d, _ in rendered]), K=K)
+    depth = np.array([np.where(m, d, background) for d, m in rendered], np.float32)
+    seq = ArraySequence(np.zeros((n_frames, SIZE, SIZE, 3), np.uint8), depth, K=K)
     camera = Camera.static(K, n_frames, SIZE, SIZE, world_to_camera=E)
     centre = gt[0].mean(axis=0)
     return seq, camera, np.array([m for _, m in rendered]), gt[0] - centre, np.asarray(ball.faces), centre
@@ -88,3 +92,69 @@ def test_a_spinning_ball_counts_as_still_but_a_turning_box_does_not():
         ev = measure_motion(spin, np.full(T, 0.001), extent=0.1, vertices=np.asarray(mesh.vertices),
                             shape_residual=(distance, free, eye), config=MotionConfig())
         assert ev.motion == expected
+
+
+def _camera_video(mesh_true, eyes, anchor_eye=0):
+    """Depth and masks of ``mesh_true`` (trimesh) seen from each of ``eyes`` (world camera centres), looking at it."""
+    from ovow.io.sequence import ArraySequence
+    from ovow.scene import Camera
+    from ovow.synth.toy import look_at
+
+    f = SIZE * 1.1
+    K = np.array([[f, 0, (SIZE - 1) / 2], [0, f, (SIZE - 1) / 2], [0, 0, 1.0]])
+    E = np.array([look_at(eye, [0.0, 0, 0.05]) for eye in eyes])
+    rendered = [_render(np.asarray(mesh_true.vertices), np.asarray(mesh_true.faces), K, e) for e in E]
+    T = len(eyes)
+    seq = ArraySequence(np.zeros((T, SIZE, SIZE, 3), np.uint8), np.array([d for d, _ in rendered]), K=K)
+    return seq, Camera(np.broadcast_to(K, (T, 3, 3)), E, SIZE, SIZE), np.array([m for _, m in rendered])
+
+
+def test_a_side_the_anchor_never_saw_is_no_evidence_of_deformation():
+    # the mesh is a ball (what the anchor's view shows); the real object has a bump on the far side,
+    # which comes into view when the camera goes round it: the mesh only guessed that side
+    import trimesh
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.06)
+    bump = trimesh.creation.icosphere(subdivisions=3, radius=0.035)
+    bump.apply_translation([0.0, 0.06, 0.0])
+    true = trimesh.util.concatenate([ball, bump])
+    true.apply_translation([0, 0, 0.06])
+    T = 12
+    eyes = [[0.05, -0.4, 0.3]] * 6 + [[-0.05, 0.4, 0.3]] * 6  # front (anchor), then from behind
+    seq, camera, masks = _camera_video(true, eyes)
+    poses = np.tile(make_pose(t=[0, 0, 0.06]), (T, 1, 1))
+    verts, faces = np.asarray(ball.vertices), np.asarray(ball.faces)
+    extent = float(np.linalg.norm(np.ptp(verts, axis=0)))
+    for config, expected in ((MotionConfig(), Motion.STATIC), (MotionConfig(facing_cos=-1.0), Motion.DEFORMABLE)):
+        residual = rigid_fit_residual(seq, camera, masks, verts, faces, poses, config, anchor=0)
+        ev = measure_motion(poses, np.full(T, 0.001), extent=extent, vertices=verts, shape_residual=residual,
+                            config=config)
+        assert ev.motion == expected, (config.facing_cos, residual[0])
+
+
+def test_a_still_object_whose_tracked_pose_slid_is_not_deformable():
+    # a static ball under a static camera; the tracker slid it 15 mm on frames 4-9 (as on a cone under
+    # an orbiting camera): the anchor pose explains those frames, so they show no shape change
+    seq, camera, masks, verts, faces, centre = _ball_video(12, 0.0)
+    poses = np.tile(make_pose(t=centre), (12, 1, 1))
+    poses[4:10, 0, 3] += 0.015
+    extent = float(np.linalg.norm(np.ptp(verts, axis=0)))
+    for config, deforming in ((MotionConfig(), False), (MotionConfig(anchor_fit_radius=0.0), True)):
+        distance, free, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, config, anchor=0)
+        assert shape_changes(distance, free, 0, extent, config, still=np.ones(12, bool)) == deforming, distance
+    # a squash in place is not explained by the anchor pose either: it stays deformable
+    seq, camera, masks, verts, faces, centre = _ball_video(12, 0.25)
+    residual = rigid_fit_residual(seq, camera, masks, verts, faces, poses, anchor=0)
+    ev = measure_motion(poses, np.full(12, 0.001), extent=extent, vertices=verts, shape_residual=residual)
+    assert ev.motion == Motion.DEFORMABLE
+
+
+def test_free_space_along_the_outline_is_not_counted():
+    # a pose one pixel off leaves a sliver of "seen past" pixels along the outline, not a region
+    seq, camera, masks, verts, faces, centre = _ball_video(4, 0.0, background=1.0)
+    poses = np.tile(make_pose(t=centre), (4, 1, 1))
+    poses[1:, 0, 3] += 0.004  # ~1.3 px at this distance
+    _, edge, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, MotionConfig(free_space_edge_px=0),
+                                    anchor=0)
+    _, inner, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, anchor=0)
+    assert edge[1:].min() > 0.02 and inner[1:].max() < 0.005, (edge, inner)

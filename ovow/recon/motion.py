@@ -11,11 +11,14 @@ is what the class means physically:
 - **deformable**: the rigid fit of the mesh does not explain the observations on a lasting
   share of frames, measured both ways (:func:`rigid_fit_residual`: observed points off the
   posed mesh, and the camera seeing past where the posed mesh should be), as a rise above
-  the best-fitting frame (:func:`shape_changes`). A rigid object whose single-view mesh meets
-  sides it was not built from also fits worse, so the thresholds are loose where it turns
-  or the view changes, and tight on frames that show what the anchor frame showed (a
-  sponge compressed or a ball squashed in place). Without that evidence the tracker's
-  residual decides: above ``tau_rmse`` on a large share of the tracked frames;
+  the best-fitting frame (:func:`shape_changes`). Only the surface the anchor frame saw is
+  compared (the rest of a single-view mesh is a guess that an orbiting camera or a turn
+  shows wrong), and a frame the anchor pose explains is no change even where the tracked
+  pose slid. A rigid object still fits somewhat worse where it turns or the view changes,
+  so the thresholds are loose there, and tight on frames that show what the anchor frame
+  showed (a sponge compressed, a ball squashed, a slab bent in place). Without that
+  evidence the tracker's residual decides: above ``tau_rmse`` on a large share of the
+  tracked frames;
 - **rigid**: otherwise.
 
 Robust statistics (a percentile, not the maximum) keep one bad registration from
@@ -58,13 +61,33 @@ class MotionConfig:
     #: on an object not turned since the anchor, show no side the anchor did not, so a single-view mesh
     #: cannot explain a rise of the residual there
     still_view_deg: float = 8.0
+    #: and whose centre is within this fraction of the object's size of the anchor's (deformables pushed in
+    #: place stay within ~0.17: a squashed ball 0.17, a pushed sponge 0.15, a bent slab 0.04)
+    still_shift_rel: float = 0.2
     #: rise of the free-space share on such still-view frames that means deformation: rigid objects
-    #: stay within ~0.03 there (mask edges), a compressed sponge reaches ~0.14, a squashed ball ~0.07
+    #: stay within ~0.003 there (~0.06 along a thin object's outline without ``free_space_edge_px``),
+    #: a compressed sponge reaches ~0.17, a squashed ball ~0.1
     tau_free_space_still: float = 0.05
     #: m, and as a fraction of the size (the larger counts): rise of the rigid-fit residual on
-    #: still-view frames that means deformation (rigid ~0.1 cm there, a squashed ball ~0.6 cm)
-    tau_shape_still: float = 0.003
-    tau_shape_still_rel: float = 0.02
+    #: still-view frames that means deformation. Rigid and static objects stay within ~1 mm there at
+    #: any size (suite scenes 3-5 and deformable 0-4, 15-44 cm); a squashed ball reaches ~7 mm, a slab
+    #: bent at one end only ~3.3 mm (its tracked pose tilts to follow the bend), so the size term is small
+    tau_shape_still: float = 0.002
+    tau_shape_still_rel: float = 0.005
+    #: cosine: only mesh surface whose normal faced the anchor camera by more than this was seen when the mesh
+    #: was built (the rest is completion); observed points nearest to other surface, and free space behind
+    #: it, are no evidence of deformation: a rigid object under an orbiting camera shows sides that the
+    #: single-view mesh only guessed. -1 counts all of the surface
+    facing_cos: float = 0.2
+    #: m; frames whose tracked centre is within this of the anchor's are also fitted at the anchor pose and the
+    #: better fit counts: a static object's tracked pose can slide 1-2 cm along a symmetric or partly seen
+    #: surface under an orbiting camera (seed 5's cone: a 15 mm rise at the tracked pose, 1 mm at the anchor
+    #: pose), while a deforming object fits neither. 0 uses the tracked pose only
+    anchor_fit_radius: float = 0.03
+    #: px; free space is counted this far inside the posed mesh's silhouette only: a pixel of pose or mask
+    #: error along the outline of a thin object (a 2 cm bar) is already ~5 % of its pixels, while a
+    #: compressed sponge or a bent slab frees whole regions. 0 counts the outline too
+    free_space_edge_px: int = 2
 
 
 @dataclass(frozen=True)
@@ -141,7 +164,10 @@ def measure_motion(
             turn = invert_se3(poses[anchor]) @ poses
             turn[:, :3, 3] = 0.0
             shifts = _surface_shifts(np.asarray(vertices, np.float64), turn)
-            still = (np.degrees(np.arccos(cos)) <= config.still_view_deg) & (shifts <= tau_t)
+            # and not carried far: a move by a good part of its size changes the perspective and what occludes
+            # it, so a rigid tray slid 20 cm under a static camera (6 deg) fits worse by 2-3 mm on its way
+            near = np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.still_shift_rel * extent
+            still = (np.degrees(np.arccos(cos)) <= config.still_view_deg) & (shifts <= tau_t) & near
         deforming = shape_changes(distance, free_space, anchor, extent, config, still=still)
         motion = Motion.DEFORMABLE if deforming else Motion.RIGID if moving else Motion.STATIC
     elif not moving:
@@ -186,7 +212,8 @@ def classify_motion(
 
 
 def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
-                       config: MotionConfig = MotionConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       config: MotionConfig = MotionConfig(), *,
+                       anchor: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rigid fit's residual over time, both ways: data -> model distance and model -> data free space.
 
     This is the full rigid-fit residual, not the tracker's inlier rmse (which is truncated
@@ -195,18 +222,26 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     its observed points on the template's planes (data -> model stays small) but the rigid
     template now covers pixels where the camera sees the background *behind* it.
 
+    Only the surface the anchor frame saw counts (``facing_cos``): the mesh is built from
+    that view, and what it guessed of the other sides is no evidence when they come into
+    view. Frames near the anchor are also fitted at the anchor pose (``anchor_fit_radius``),
+    so a tracked pose that slid on a still object does not read as a shape change.
+
     Parameters
     ----------
     seq : sequence with depth (metres); camera : ovow.Camera
     masks : (T, H, W) bool; vertices (V, 3) / faces (F, 3): the object-frame mesh
     poses : (T, 4, 4) object-to-world as tracked rigidly
+    anchor : the frame the mesh was built from; None = the largest mask (paper t*_i, as the track's)
 
     Returns
     -------
-    distance : (T,) metres, ``shape_percentile`` of the observed-point-to-posed-surface distances
-    free_space : (T,) share of the pixels the posed mesh covers where the camera sees past it
-        (outside the mask and farther than the mesh by ``free_space_margin``); occluders in front
-        do not count. NaN where the object has fewer than 10 valid pixels.
+    distance : (T,) metres, ``shape_percentile`` of the distances from the observed points to the posed
+        surface (zero for a point whose nearest surface the anchor did not see)
+    free_space : (T,) share of the posed mesh's pixels where the camera sees past it (outside the mask
+        and farther than the mesh by ``free_space_margin``) on surface the anchor saw, at least
+        ``free_space_edge_px`` inside the mesh's outline; occluders in front do not count. NaN where
+        the object has fewer than 10 valid pixels.
     view : (T, 3) unit direction from the object's posed centre to the camera, world frame: where it
         stays near the anchor's and the object has not turned, the camera sees the same sides
         as when the mesh was built (measured in the world, not the object frame: ICP may spin a
@@ -214,49 +249,118 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     """
     import open3d as o3d
 
-    from ovow.recon.deform import observed_points
-
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    rng = np.random.default_rng(0)
     T = len(poses)
+    if anchor is None:
+        anchor = int(np.argmax(masks.reshape(T, -1).sum(axis=1)))
+    # the anchor camera's centre in the object frame: surface facing it is what the mesh was built from
+    eye_anchor = (invert_se3(poses[anchor]) @ camera.camera_to_world(anchor))[:3, 3]
     distance, free = np.full(T, np.nan), np.full(T, np.nan)
-    H, W = masks.shape[1:]
+    rng = np.random.default_rng(0)
+    for t in range(T):
+        distance[t], free[t] = _fit(scene, seq[t].depth, masks[t], camera.K[t], camera.camera_to_world(t), poses[t],
+                                    vertices, eye_anchor, config, rng)
+    near = np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.anchor_fit_radius
+    near[anchor] = False
+    # the anchor pose is tried only where the tracked one leaves a rise the tight thresholds would count (a
+    # rigid object fitting well at its tracked pose does not need it: one fit per frame), and it replaces
+    # the tracked pose only where it explains the frame within those thresholds: "not moved, not changed"
+    # holds or not as a whole (a slab bent at one end fits the anchor pose better at the 90th percentile
+    # than its tilted tracked pose, but not within them)
+    d_rise, f_rise = _rise(distance, free, anchor)
+    with np.errstate(invalid="ignore"):
+        d_ref, f_ref = np.nanmax(distance - d_rise), np.nanmax(free - f_rise)  # the reference frames' values
+    tau_still = max(config.tau_shape_still, config.tau_shape_still_rel * float(np.linalg.norm(np.ptp(vertices, axis=0))))
+    for t in np.flatnonzero(near & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))):
+        d, f = _fit(scene, seq[t].depth, masks[t], camera.K[t], camera.camera_to_world(t), poses[anchor], vertices,
+                    eye_anchor, config, rng)
+        if d - d_ref <= tau_still and not f - f_ref > config.tau_free_space_still:  # NaN: no free-space evidence
+            distance[t], free[t] = d, f
     # unit direction from the posed mesh centre (the object frame's origin) to the camera centre
     eye = camera.centers - poses[:, :3, 3]
     eye /= np.maximum(np.linalg.norm(eye, axis=1, keepdims=True), 1e-12)
-    for t in range(T):
-        if masks[t].sum() < 10:
-            continue
-        depth = seq[t].depth
-        K = camera.K[t]
-        c2o = invert_se3(poses[t]) @ camera.camera_to_world(t)
-        pts = observed_points(depth, masks[t], K, c2o)
-        if len(pts) < 10:
-            continue
-        if len(pts) > config.shape_points:
-            pts = pts[rng.choice(len(pts), config.shape_points, replace=False)]
-        distance[t] = float(np.percentile(scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy(),
-                                          config.shape_percentile))
-        # rays through the pixels of the posed mesh's bounding box, cast in the object frame
-        o2c = invert_se3(c2o)
-        cam_v = vertices @ o2c[:3, :3].T + o2c[:3, 3]
-        if (cam_v[:, 2] <= 1e-3).any():
-            continue
-        uv = cam_v[:, :2] / cam_v[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
-        u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int), 0, [W - 1, H - 1])
-        u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int), 0, [W - 1, H - 1])
-        vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-        dirs = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones(uu.shape)], axis=-1).reshape(-1, 3)
-        rays = np.concatenate([np.broadcast_to(c2o[:3, 3], dirs.shape), dirs @ c2o[:3, :3].T], axis=1)
-        z_model = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()  # = camera z (dir z=1)
-        hit = np.isfinite(z_model)
-        if hit.sum() < 10:
-            continue
-        z_obs = depth[vv.ravel(), uu.ravel()]
-        past = (z_obs > z_model + config.free_space_margin) & ~masks[t][vv.ravel(), uu.ravel()]
-        free[t] = float(past[hit].mean())
     return distance, free, eye
+
+
+def _fit(scene, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, c2w: np.ndarray, pose: np.ndarray,
+         vertices: np.ndarray, eye_anchor: np.ndarray, config: MotionConfig, rng) -> tuple[float, float]:
+    """One frame's (distance, free space) of :func:`rigid_fit_residual` with the mesh at ``pose``; NaN if unseen."""
+    import cv2
+    import open3d as o3d
+
+    from ovow.recon.deform import observed_points
+
+    nan = float("nan")
+    if mask.sum() < 10:
+        return nan, nan
+    H, W = mask.shape
+    c2o = invert_se3(pose) @ c2w
+    pts = observed_points(depth, mask, K, c2o)
+    if len(pts) < 10:
+        return nan, nan
+    if len(pts) > config.shape_points:
+        pts = pts[rng.choice(len(pts), config.shape_points, replace=False)]
+    closest = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
+    near = closest["points"].numpy().astype(np.float64)
+    # a point nearest to surface the anchor did not see is no evidence; it still counts in the share of
+    # points (as explained), so dropping it cannot make the rest weigh more (a mug's handle seen behind
+    # a wrongly spun pose stays under the 90th percentile, as it is without this filter)
+    off = np.linalg.norm(pts - near, axis=1)
+    off[~_faces_eye(closest["primitive_normals"].numpy(), near, eye_anchor, config.facing_cos)] = 0.0
+    distance = float(np.percentile(off, config.shape_percentile))
+    # rays through the pixels of the posed mesh's bounding box, cast in the object frame
+    o2c = invert_se3(c2o)
+    cam_v = vertices @ o2c[:3, :3].T + o2c[:3, 3]
+    if (cam_v[:, 2] <= 1e-3).any():
+        return distance, nan
+    uv = cam_v[:, :2] / cam_v[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int), 0, [W - 1, H - 1])
+    u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int), 0, [W - 1, H - 1])
+    vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+    dirs = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones(uu.shape)], axis=-1).reshape(-1, 3)
+    dirs = dirs @ c2o[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(c2o[:3, 3], dirs.shape), dirs], axis=1)
+    cast = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    z_model = cast["t_hit"].numpy()  # = camera z (dir z=1)
+    hit = np.isfinite(z_model)
+    if hit.sum() < 10:
+        return distance, nan
+    # as for the points: free space counts where it is evidence (inside the outline, on surface the
+    # anchor saw) and the share is of all the mesh's pixels
+    if config.free_space_edge_px > 0:
+        r = config.free_space_edge_px
+        inner = cv2.erode(hit.reshape(vv.shape).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8),
+                          borderValue=0).ravel() > 0
+    else:
+        inner = hit.copy()
+    inner[inner] = _faces_eye(cast["primitive_normals"].numpy()[inner], c2o[:3, 3] + dirs[inner] * z_model[inner, None],
+                              eye_anchor, config.facing_cos)
+    z_obs = depth[vv.ravel(), uu.ravel()]
+    past = (z_obs > z_model + config.free_space_margin) & ~mask[vv.ravel(), uu.ravel()] & inner
+    return distance, float(past[hit].mean())
+
+
+def _faces_eye(normals: np.ndarray, points: np.ndarray, eye: np.ndarray, min_cos: float) -> np.ndarray:
+    """(N,) bool: surface at ``points`` with (unit) ``normals`` faces the camera centre ``eye`` by more than ``min_cos``."""
+    to_eye = eye - points
+    to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
+    return np.einsum("ij,ij->i", normals, to_eye) > min_cos
+
+
+def _rise(distance: np.ndarray, free_space: np.ndarray, anchor: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) rises of both statistics above their reference frame (NaN where not measured); see :func:`shape_changes`."""
+
+    def rise(x: np.ndarray) -> np.ndarray:
+        # the anchor frame fits its own mesh best; the tracked poses of the other frames may sit a
+        # constant fraction of a millimetre off it, so the best of those is the reference
+        seen = np.isfinite(x)
+        others = seen.copy()
+        others[anchor] = False
+        ref = others if others.any() else seen
+        return x - np.min(x[ref]) if ref.any() else np.full(len(x), np.nan)
+
+    return rise(np.asarray(distance, np.float64)), rise(np.asarray(free_space, np.float64))
 
 
 def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, extent: float,
@@ -272,20 +376,13 @@ def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, ext
     ``*_still`` thresholds apply: that is what catches a sponge compressed in place, whose
     residual rises less than a turning box's.
     """
-    seen = np.isfinite(distance) & np.isfinite(free_space)
+    # a frame counts where the object's points were measured; free space may be missing there (a mesh
+    # too thin for an inside ``free_space_edge_px`` from its outline): no evidence either way
+    seen = np.isfinite(distance)
     if not seen.any():
         return False
-
-    def rise(x: np.ndarray) -> np.ndarray:
-        # the anchor frame fits its own mesh best; the tracked poses of the other frames may sit a
-        # constant fraction of a millimetre off it, so the best of those is the reference
-        others = seen.copy()
-        others[anchor] = False
-        base = float(np.min(x[others])) if others.any() else float(x[anchor])
-        return x[seen] - base
-
     tau = max(config.tau_shape, config.tau_shape_rel * extent)
-    d_rise, f_rise = rise(distance), rise(free_space)
+    d_rise, f_rise = (np.nan_to_num(x[seen], nan=0.0) for x in _rise(distance, free_space, anchor))
     over = (d_rise > tau) | (f_rise > config.tau_free_space)
     if still is not None:
         tau_still = max(config.tau_shape_still, config.tau_shape_still_rel * extent)
