@@ -212,3 +212,65 @@ def test_neighbours_seen_apart_in_every_frame_stay_two():
     b = {t: rng.uniform([0.055, 0, 0], [0.1, 0.05, 0.05], (100, 3)) for t in range(10)}
     tr = _tracker_with([(a, [50, 20, 10]), (b, [50, 20, 10])])  # same colour, touching, both always seen
     assert len(tr.merged()) == 2
+
+
+def test_pieces_of_a_turning_object_are_joined():
+    # two parts of one object turning about the vertical: their offset turns, their distance stays
+    rng = np.random.default_rng(2)
+
+    def part(centre, t):
+        a = 0.15 * t
+        rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        return (rng.uniform(-0.025, 0.025, (100, 3)) + centre) @ rot.T
+
+    left = {t: part([-0.03, 0, 0.03], t) for t in range(12)}
+    right = {t: part([0.03, 0, 0.03], t) for t in range(12)}
+    first = {t: (left[t] if t >= 6 else np.concatenate([left[t], right[t]])) for t in range(12)}
+    split = {t: right[t] for t in range(6, 12)}
+    tr = _tracker_with([(first, [50, 20, 10]), (split, [50, 20, 10])])
+    assert len(tr.merged()) == 1
+
+
+def test_flat_plate_on_the_table_is_found():
+    # a 5 mm plate is within tau_plane of the table: its colour, rare on the table, and its level top find it
+    plate = (_box([0.12, 0.09, 0.005]), _still(make_pose(t=[-0.08, 0.0, 0.0025])))
+    can = (Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)),
+           _still(make_pose(t=[0.1, 0.05, 0.05])))
+    seq, camera = _film([plate, can], [[230, 200, 30], [40, 40, 200]])
+    tracks = segment(_without_masks(seq), camera)
+    truth = seq[0].mask
+    assert len(tracks) == 2, [t.label for t in tracks]
+    assert max(_iou(tr.masks[0], truth == 1) for tr in tracks) > 0.7
+    # the same plate in the table's own colour is the table
+    seq, camera = _film([plate, can], [[150, 140, 120], [40, 40, 200]])
+    assert len(segment(_without_masks(seq), camera)) == 1
+
+
+def test_object_cut_in_two_by_an_occluder_is_one_instance():
+    # a long bar behind a tall box: two pieces of its colour, the gap between them is the box in front
+    bar = (_box([0.3, 0.03, 0.03]), _still(make_pose(t=[0.0, 0.08, 0.015])))
+    box = (_box([0.08, 0.04, 0.16]), _still(make_pose(t=[0.0, -0.06, 0.08])))
+    seq, camera = _film([bar, box], [[40, 170, 40], [200, 40, 40]])
+    tracks = segment(_without_masks(seq), camera)
+    truth = seq[0].mask
+    assert len(tracks) == 2, [t.label for t in tracks]
+    assert max(_iou(tr.masks[0], truth == 1) for tr in tracks) > 0.65  # thin at 128 px; each piece alone is < 0.5
+    # two blocks of that colour with only the table between them stay two
+    blocks = [(_box([0.1, 0.06, 0.06]), _still(make_pose(t=[x, 0.08, 0.03]))) for x in (-0.11, 0.11)]
+    seq, camera = _film(blocks, [[40, 170, 40], [40, 170, 40]])
+    assert len(segment(_without_masks(seq), camera)) == 2
+
+
+def test_table_seen_through_a_torus_is_not_its_floor():
+    # the hole shows the table at the table's height and in its colours: not the torus's (a bowl's floor is)
+    torus = (Mesh.from_trimesh(trimesh.creation.torus(0.06, 0.02)), _still(make_pose(t=[0.0, 0.0, 0.02])))
+    seq, camera = _film([torus], [[200, 30, 30]])
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 1
+    truth = seq[0].mask == 1
+    assert _iou(tracks[0].masks[0], truth) > 0.85
+    from scipy import ndimage
+
+    # at 128 px the hole's rim pixels, at the torus's depth, still join it; its middle does not
+    hole = ndimage.binary_fill_holes(truth) & ~truth
+    assert hole.sum() > 50 and (tracks[0].masks[0] & hole).sum() < 0.7 * hole.sum()

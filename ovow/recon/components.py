@@ -5,10 +5,13 @@ extent, split where neighbours jump in depth or fold into a concave crease (two 
 meeting); the pixels just above the table (an object's blurred foot, which bridges objects
 standing close) connect nothing and join their object afterwards. Each component is cut
 into colour regions (k-means), and two regions of distinct colours meeting at a concave
-seam are two objects (a mug against a drill). Then parts of one object are joined (a cup's
-inner wall, a tray's floor inside its rim, a bowl's front wall cut off at the rim, all of
-the object's colour), and components that rest on nothing are dropped, as are those whose
-foot is not on the table in the image (a chair seat behind the table at its height).
+seam are two objects (a mug against a drill). A level piece a few millimetres above the
+table in a colour rare on it is a flat object (a plate thinner than the plane tolerance).
+Then parts of one object are joined (a cup's inner wall, a tray's floor inside its rim or
+its rim, a bowl's front wall cut off at the rim, all of the object's colour; two pieces of
+one colour with an object in front of the gap between them), and components that rest on
+nothing are dropped, as are those whose foot is not on the table in the image (a chair seat
+behind the table at its height).
 """
 
 from __future__ import annotations
@@ -293,8 +296,21 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     # low pieces left over: the foot of the component they border most, else (a flat object) their own
     on_support = valid & (np.abs(height) < cfg.tau_plane + cfg.tau_plane_rel * depth)
     low, n_low = ndimage.label(obj & ~cut & (out == 0))
+    # colours rare on the visible support are not the table's: a flat object lying on it
+    rare = _rare_colour(lab, on_support, cfg)
+    # ... unless it lies within an object's outline: that is the object's floor (a bowl's), see _fill_floors
+    hulls = _hulls(out, ndimage)
+    inside = np.zeros(out.shape, bool)
+    for _, sl, hull in hulls:
+        inside[sl] |= hull
+    flat = [p for p in _flat_objects(on_support & (height > cfg.flat_min_height) & (out == 0) & rare, height,
+                                     min_pixels, cfg, ndimage) if inside[p].mean() < 0.5]
+    for n, piece in enumerate(flat, n_low + 1):
+        low[piece] = n
     ring = np.ones((2 * k + 3,) * 2, bool)
     for i, box in enumerate(ndimage.find_objects(low), 1):
+        if box is None:
+            continue
         sl = _grow_box(box, k + 1, obj.shape)
         piece = low[sl] == i
         if piece.sum() < min_pixels:
@@ -302,41 +318,165 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         near = out[sl][ndimage.binary_dilation(piece, structure=ring) & ~piece]
         near = near[near > 0]
         host = np.bincount(near).argmax() if len(near) else 0
-        # a foot has its object's colour; a low piece of another colour is a flat object (a board under a
-        # can), unless it lies on the support: the table seen through a hole (a torus, a handle)
+        # a foot has its object's colour (so has a bracket's leg lying flat); a low piece of another colour is
+        # a flat object (a board under a can), unless it lies on the support: the table seen through a hole
+        # (a torus, a handle), which a level piece of a colour rare on the table is not
         if host and np.linalg.norm(colour_of(lab[sl][piece]) - colour_of(lab[out == host])) < cfg.colour_split_delta:
             out[sl][piece] = host
-        elif on_support[sl][piece].mean() < 0.5:
+        elif i > n_low or on_support[sl][piece].mean() < 0.5:
             n_out += 1
             out[sl][piece] = n_out
     if not out.any():
         return out
     labels = _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
-    return _fill_floors(labels, valid & (height < cfg.core_height), cfg, ndimage)
+    labels = _join_occluded(labels, cam_pts, height, lab, cfg, ndimage)
+    return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
 
 
-def _fill_floors(labels: np.ndarray, low: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
-    """Give each object the low pixels it encloses in the image (a bowl's floor, taken for the table).
+def _join_occluded(labels: np.ndarray, cam_pts: np.ndarray, height: np.ndarray, lab: np.ndarray, cfg: SegmentConfig,
+                   ndimage) -> np.ndarray:
+    """Join two pieces of one object cut apart in the image by an object in front of it (amodal join).
 
-    A bowl seen from above shows its floor at the table's height, and the rim in front of it
-    is thin: the floor is not a hole of the object, only of its convex hull. Low pixels inside
-    the hull whose surroundings are mostly the object (``floor_share``) are its floor.
+    A dumbbell behind a bottle shows as two pieces of its colour. Two pieces are joined when
+    they have one colour, their facing ends are close in 3D (``amodal_gap``: an occluder's
+    width) and at a consistent depth (``amodal_depth``), and the image line between those
+    ends crosses (``amodal_cover``) pixels of other objects not behind them: the gap is
+    explained by the occluder. Two objects side by side with the table or
+    nothing nearer between them stay two.
     """
+    ids = [int(i) for i in np.unique(labels) if i]
+    if cfg.amodal_gap <= 0 or len(ids) < 3:
+        return labels
+    depth = cam_pts[..., 2]
+    colour = {i: colour_of(lab[labels == i]) for i in ids}
+    parent = {i: i for i in ids}
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    nearest = {}
+    for i in ids:
+        dist, idx = ndimage.distance_transform_edt(labels != i, return_indices=True)
+        nearest[i] = (dist, idx)
+    for a in ids:
+        for b in ids:
+            if b <= a or root(a) == root(b) or np.linalg.norm(colour[a] - colour[b]) >= cfg.colour_split_delta:
+                continue
+            dist, idx = nearest[b]
+            rows, cols = np.nonzero(labels == a)
+            k = int(np.argmin(dist[rows, cols]))
+            pa = (rows[k], cols[k])
+            pb = (idx[0][pa], idx[1][pa])
+            steps = int(np.ceil(dist[pa]))
+            if steps < 3 or np.linalg.norm(cam_pts[pa] - cam_pts[pb]) > cfg.amodal_gap:
+                continue
+            if abs(depth[pa] - depth[pb]) > cfg.amodal_depth:
+                continue
+            line = np.round(np.linspace(pa, pb, steps + 1)[1:-1]).astype(int)
+            on = labels[line[:, 0], line[:, 1]]
+            z = depth[line[:, 0], line[:, 1]]
+            # the occluder is not behind the hidden part (it may touch it: a box against a dumbbell's bar);
+            # unlabelled pixels above the table at the ends' depth are the object itself (a cut line)
+            front = (on > 0) & (on != a) & (on != b) & (z > 0) & (z < min(depth[pa], depth[pb]) + cfg.jump)
+            seen = (on == 0) & (height[line[:, 0], line[:, 1]] > cfg.core_height) & (
+                np.abs(z - 0.5 * (depth[pa] + depth[pb])) < cfg.amodal_depth)
+            if front.any() and (front | seen).mean() >= cfg.amodal_cover:
+                parent[root(b)] = root(a)
+    lut = np.zeros(labels.max() + 1, np.int32)
+    for i in ids:
+        lut[i] = root(i)
+    return lut[labels]
+
+
+def _rare_colour(lab: np.ndarray, common: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
+    """(h, w) bool: pixels whose colour is rare among the ``common`` pixels.
+
+    Rare: its colour bin holds under ``flat_rare_share`` as many of them as the fullest bin
+    (the table's main colour), so a flat object's own colour stays rare however much of the
+    visible table it covers.
+
+    Colours are binned twice, the second grid shifted by half a bin: a table colour near a bin
+    edge of one grid is inside a bin of the other, so only a colour rare in both is rare.
+    """
+    pix = lab * LAB_WEIGHT / cfg.flat_colour_bin
+    rare = np.ones(lab.shape[:2], bool)
+    for shift in (0.0, 0.5):
+        key = np.floor(pix + shift).astype(np.int64) + 64  # weighted CIELAB / bin stays within +-64 bins
+        flat = (key[..., 0] * 128 + key[..., 1]) * 128 + key[..., 2]
+        bins, counts = np.unique(flat[common], return_counts=True)
+        share = np.zeros(flat.shape)
+        pos = np.clip(np.searchsorted(bins, flat), 0, len(bins) - 1)
+        hit = bins[pos] == flat if len(bins) else np.zeros(flat.shape, bool)
+        share[hit] = counts[pos[hit]] / max(counts.max(initial=0), 1)
+        rare &= share < cfg.flat_rare_share
+    return rare
+
+
+def _flat_objects(candidates: np.ndarray, height: np.ndarray, min_pixels: int, cfg: SegmentConfig, ndimage
+                  ) -> list[np.ndarray]:
+    """Masks of flat objects lying on the support (a plate thinner than tau_plane, taken for the table).
+
+    ``candidates``: pixels on the support, a little above it, of a colour rare on it.
+
+    Height alone cannot tell a 5 mm plate from the table; its colour can: pixels a little
+    above the support (``flat_min_height``) whose colour is rare on the visible support,
+    connected, not specks and level (``flat_max_spread``), are an object lying on it. An
+    object's foot (its wall sloping up from the table) and a shadow on a real table under a
+    noisy depth are not level; the table seen through a hole (a torus) has the table's colours.
+    """
+    if not candidates.any():
+        return []
+    pieces, count = ndimage.label(candidates)
+    sizes = np.bincount(pieces.ravel())
+    out = []
+    for i in range(1, count + 1):
+        if sizes[i] < min_pixels:
+            continue
+        piece = pieces == i
+        lo, hi = np.percentile(height[piece], [10, 90])
+        if hi - lo < cfg.flat_max_spread:
+            out.append(piece)
+    return out
+
+
+def _hulls(labels: np.ndarray, ndimage) -> list[tuple[int, tuple[slice, slice], np.ndarray]]:
+    """Per component: (id, box, bool image convex hull within the box)."""
     cv2 = require("cv2", "floor filling", "opencv-python-headless")
-    out = labels.copy()
+    out = []
     for i, box in enumerate(ndimage.find_objects(labels), 1):
         if box is None:
             continue
         sl = _grow_box(box, 2, labels.shape)
-        own = labels[sl] == i
-        rows, cols = np.nonzero(own)
-        hull = np.zeros(own.shape, np.uint8)
+        rows, cols = np.nonzero(labels[sl] == i)
+        hull = np.zeros(labels[sl].shape, np.uint8)
         cv2.fillConvexPoly(hull, cv2.convexHull(np.stack([cols, rows], axis=1).astype(np.int32)), 1)
-        pieces, count = ndimage.label(hull.astype(bool) & low[sl] & (labels[sl] == 0))
+        out.append((i, sl, hull.astype(bool)))
+    return out
+
+
+def _fill_floors(labels: np.ndarray, low: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
+    """Give each object the low pixels it encloses in the image (a bowl's floor, taken for the table).
+
+    A bowl seen from above shows its floor at the table's height, and the rim in front of it
+    is thin: the floor is not a hole of the object, only of its convex hull. Low pixels inside
+    the hull whose surroundings are mostly the object (``floor_share``) are its floor, unless
+    they have the table's colours (those of the low pixels outside every object's hull): the
+    table seen through a torus's hole.
+    """
+    out = labels.copy()
+    hulls = _hulls(labels, ndimage)
+    inside = np.zeros(labels.shape, bool)
+    for _, sl, hull in hulls:
+        inside[sl] |= hull
+    rare = _rare_colour(lab, low & ~inside & (labels == 0), cfg)
+    for i, sl, hull in hulls:
+        pieces, count = ndimage.label(hull & low[sl] & (labels[sl] == 0))
         for j in range(1, count + 1):
             piece = pieces == j
             ring = ndimage.binary_dilation(piece, iterations=2) & ~piece
-            if ring.any() and (labels[sl][ring] == i).mean() >= cfg.floor_share:
+            if ring.any() and (labels[sl][ring] == i).mean() >= cfg.floor_share and rare[sl][piece].mean() >= cfg.floor_rare:
                 out[sl][piece] = i
     return out
 
@@ -424,9 +564,10 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
             parent[root(i)] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
     area = {i: int((labels == i).sum()) for i in stats}
     for i in stats:
-        # a smaller part of the host's colour, no higher, that fills in the host's outline is part of
-        # it (a bowl's front wall cut off from its inside at the rim); a neighbour that sticks out is not
-        hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.nest_tol
+        # a smaller part of the host's colour, no higher (or as high as a rim: a tray's rim cut off from
+        # its floor), that fills in the host's outline is part of it (a bowl's front wall cut off from
+        # its inside at the rim); a neighbour that sticks out is not
+        hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.rim_rise
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
                  and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop]
         if hosts and root(i) != root(hosts[0]):

@@ -15,12 +15,16 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
    stacked on another) do not connect, nor do pixels within ``core_height`` of the
    support (the blurred feet of objects standing close); a component's colour regions
    of distinct colours meeting at a concave seam are split apart (touching objects at the
-   same depth); parts of one object seen apart are joined again; what does not stand on
-   the table (in 3D and in the image) is dropped.
+   same depth); parts of one object seen apart are joined again (a tray's rim, two pieces of
+   one colour cut apart by an object in front of them); a level piece of a colour rare on
+   the table, too thin to rise above ``tau_plane``, is a flat object; what does not stand
+   on the table (in 3D and in the image) is dropped.
 4. **Tracking**: components are matched to the instances of the previous frames by 3D
    overlap after a constant-velocity prediction, with the Hungarian method
    (``scipy.optimize.linear_sum_assignment``), then by centroid distance; a second piece
-   of an occluded instance joins it; tracks broken by a short gap are joined.
+   of an occluded instance joins it; tracks broken by a short gap are joined, and so are
+   tracks that are pieces of one object (seen apart in some frames only, keeping their
+   distance as they move).
 5. Instances whose largest mask is under ``tau_area`` pixels, or seen in too few frames,
    are dropped; labels come from the labeller (``red_box_0``).
 """
@@ -64,12 +68,22 @@ class SegmentConfig:
     crease_deg: float = 35.0  #: concave bend (deg) between normals that separates touching objects
     solidity_drop: float = 0.05  #: a same-coloured part joins a larger one if their union is nearly as convex (image)
     floor_share: float = 0.6  #: low pixels inside an object's image hull whose border is this much the object are its floor
+    floor_rare: float = 0.5  #: ... if at least this share of them has a colour rare on the table (not a torus's hole)
     enclosed_share: float = 0.6  #: a part whose image border is this much other parts is inside them
     nest_tol: float = 0.01  #: m: a part within this of another's top and above its bottom is inside it
+    rim_rise: float = 0.025  #: m: a same-coloured part within a larger one's outline rising this little above it is its rim
+    amodal_gap: float = 0.15  #: m: two same-coloured pieces whose facing ends are this close, with an object in front
+    #: of the gap between them, are one object behind it (0 = never joined)
+    amodal_depth: float = 0.05  #: m: ... if the ends are at a consistent depth (this close in depth)
+    amodal_cover: float = 0.9  #: ... and this share of the image line between the ends is nearer objects
     touch_height: float = 0.03  #: m: a component reaching this close to the support rests on it
     touch_fraction: float = 0.6  #: ... or whose lowest point is below this fraction of its top height
     min_support_contact: int = 4  #: px (working resolution) of visible support a resting object must border
     touch_max: float = 0.06  #: m, but never higher than this (a chair seat behind the table is not resting)
+    flat_min_height: float = 0.002  #: m: a flat object (a 5 mm plate) within tau_plane of the support rises at least this
+    flat_rare_share: float = 0.1  #: ... and a colour this rare on the visible support, relative to its main colour
+    flat_max_spread: float = 0.002  #: m: ... and is level: its 10-90 % heights differ less (a foot slopes up)
+    flat_colour_bin: float = 20.0  #: CIELAB (weighted as colours are compared) bin size of the support's colour histogram
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
@@ -84,9 +98,11 @@ class SegmentConfig:
     handover: int = 2  #: frames a broken track and its continuation may overlap (seen in pieces meanwhile)
     min_frames_share: float = 0.05  #: instances seen in fewer frames (share of the video) are dropped
     max_track_points: int = 800  #: points kept per track for matching
-    fragment_gap: float = 0.015  #: m: two tracks this close wherever both are seen may be pieces of one object
+    fragment_gap: float = 0.015  #: m: a track whose first points are this close to a group's last ones continues it
+    fragment_join_gap: float = 0.04  #: m: two tracks this close wherever both are seen may be pieces of one object (cut
+    #: apart by a crease or jump line a few working pixels wide)
     fragment_covisible: float = 0.7  #: ... if seen together in at most this share of the frames either is seen
-    fragment_steady: float = 0.02  #: m: ... and their centroids keep their offset within this (they move as one)
+    fragment_steady: float = 0.02  #: m: ... and their centroids keep their distance within this (they move as one)
     seed: int = 0  #: RANSAC and subsampling
 
 
@@ -414,7 +430,7 @@ class _Tracker:
         """Join groups that are pieces of one object: an occluder cuts it in two in some frames only.
 
         Two pieces of one object have its colour, touch wherever both are seen, keep their
-        offset (they move as one) and are often seen as one component, so they are seen
+        distance (they move as one) and are often seen as one component, so they are seen
         *apart* in only some of their frames (``fragment_covisible``). Two objects side by
         side are seen apart in every frame and stay two.
         """
@@ -444,8 +460,9 @@ class _Tracker:
                     if np.linalg.norm(ca - cb) >= cfg.colour_split_delta:
                         continue
                     gaps = [cKDTree(sa[t]).query(sb[t], k=1)[0].min() for t in both]
-                    offsets = np.array([sa[t].mean(0) - sb[t].mean(0) for t in both])
-                    if max(gaps) > cfg.fragment_gap or np.linalg.norm(offsets.std(axis=0)) > cfg.fragment_steady:
+                    # rigid motion keeps the distance between two parts' centroids, not their offset (it turns)
+                    apart = np.array([np.linalg.norm(sa[t].mean(0) - sb[t].mean(0)) for t in both])
+                    if max(gaps) > cfg.fragment_join_gap or apart.std() > cfg.fragment_steady:
                         continue
                     groups[a] += groups.pop(b)
                     infos[a] = info(groups[a])
