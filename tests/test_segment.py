@@ -46,6 +46,11 @@ def _without_masks(seq) -> ArraySequence:
     return ArraySequence(np.array([f.color for f in seq]), np.array([f.depth for f in seq]), K=seq.K)
 
 
+def _can(centre):
+    """A 6 cm x 10 cm can standing still with its centre at ``centre``."""
+    return Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)), _still(make_pose(t=centre))
+
+
 def _iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
@@ -168,8 +173,7 @@ def test_shape_nouns():
 def test_object_standing_on_a_wider_board_is_its_own_instance():
     # seen from above, the board surrounds the can in the image: the can stands on it, it is not the board's floor
     board = (_box([0.18, 0.14, 0.02]), _still(make_pose(t=[0.0, 0.0, 0.01])))
-    can = (Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)),
-           _still(make_pose(t=[0.0, 0.0, 0.07])))
+    can = _can([0.0, 0.0, 0.07])
     seq, camera = _film([board, can], [[25, 25, 30], [230, 120, 170]])
     tracks = segment(_without_masks(seq), camera)
     truth = seq[0].mask
@@ -234,8 +238,7 @@ def test_pieces_of_a_turning_object_are_joined():
 def test_flat_plate_on_the_table_is_found():
     # a 5 mm plate is within tau_plane of the table: its colour, rare on the table, and its level top find it
     plate = (_box([0.12, 0.09, 0.005]), _still(make_pose(t=[-0.08, 0.0, 0.0025])))
-    can = (Mesh.from_trimesh(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)),
-           _still(make_pose(t=[0.1, 0.05, 0.05])))
+    can = _can([0.1, 0.05, 0.05])
     seq, camera = _film([plate, can], [[230, 200, 30], [40, 40, 200]])
     tracks = segment(_without_masks(seq), camera)
     truth = seq[0].mask

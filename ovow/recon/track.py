@@ -29,7 +29,10 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   frame is re-registered globally: FPFH features (Open3D) + a seeded RANSAC against the whole
   model, refined by ICP; among the candidates within ``pick_margin`` of the best fitness the one
   closest to the prediction is kept (a symmetric object fits several poses), and the frame is
-  listed in ``TrackResult.reregistered``. Results are repeatable run to run.
+  listed in ``TrackResult.reregistered``. Sampling and RANSAC are seeded and single-threaded,
+  but Open3D's ray casting (a multithreaded Embree build) is not bit-identical run to run:
+  where neither geometry nor texture decides a motion (a mug spun with its handle out of
+  view) those differences can grow into a different track.
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
@@ -78,7 +81,7 @@ class TrackConfig:
     ransac_iterations: int = 50000  #: RANSAC trials of the global registration
     pick_margin: float = 0.05  #: after a re-registration, candidates this close to the best fitness go to the one nearest the prediction
     max_turn_deg: float = 45.0  #: a re-registered pose turning farther than this from the prediction is taken only if no other is left (a frame is 1/30 s: a mug does not flip in one)
-    seed: int = 0  #: seeds the surface sampling and RANSAC (results are repeatable)
+    seed: int = 0  #: seeds the surface sampling and RANSAC (see the module notes on repeatability)
 
 
 @dataclass(frozen=True)
