@@ -29,9 +29,9 @@ pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data no
 #: the small can; scene2 and scene3 the can stacked on the meat can, the can inside the teal bowl
 COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 8, 11), "scene2": (9, 6, 10), "scene3": (10, 7, 11),
           "scene4": (4, 4, 4), "scene5": (3, 3, 3)}
-#: scenes whose reconstruction stays still in MuJoCo (docs/real_tabletop.md: in scene1-3 a drill,
-#: a box cut off by the image's top edge or a bottle whose lower half has no depth tips over)
-STABLE = ["scene0", "scene4", "scene5"]
+#: scenes whose reconstruction stays still in MuJoCo: all of them (docs/real_tabletop.md; scene2-3's box cut
+#: off by the image's top edge and bottle whose lower half has no depth stand on flat feet, physics/foot.py)
+STABLE = sorted(COUNTS)
 
 
 @pytest.mark.parametrize("name", sorted(COUNTS))
