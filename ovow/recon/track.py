@@ -349,16 +349,16 @@ class _Registrar:
         # directions have unit camera-Z, so t is the depth
         return points, hit["primitive_normals"].numpy().astype(np.float64), t_hit, ok, colours
 
-    def _rendered(self, T_cam: np.ndarray, obs: _Observation):
+    def _rendered(self, T_cam: np.ndarray, obs: _Observation, colour: bool = False):
         """Model surface points (object frame, with normals) seen through the observation's pixel grid from ``T_cam``.
 
         Sampled like the observation (same pixels, stride, erosion and occlusion), so the two
-        clouds' centroids differ only by the pose error.
+        clouds' centroids differ only by the pose error. With ``colour``, a textured model's points carry colours.
         """
         o3d = self.o3d
         (r0, c0), (r1, c1) = obs.box
         rows, cols = np.mgrid[r0:r1 + 1:obs.stride, c0:c1 + 1:obs.stride]
-        points, normals, z, ok, colours = self._cast(T_cam, obs.K, rows.ravel(), cols.ravel(), colour=True)
+        points, normals, z, ok, colours = self._cast(T_cam, obs.K, rows.ravel(), cols.ravel(), colour=colour)
         # drop model pixels hidden behind something nearer (another object): the observation lacks them too
         seen_depth = obs.depth[rows.ravel(), cols.ravel()]
         ok &= ~((seen_depth > 0) & (seen_depth < z - self.config.corr_fine) & ~obs.mask[rows.ravel(), cols.ravel()])
@@ -454,7 +454,7 @@ class _Registrar:
         """
         reg = self.o3d.pipelines.registration
         cfg = self.config
-        target = self._rendered(T_cam, obs)
+        target = self._rendered(T_cam, obs, colour=True)
         if len(target.points) < cfg.min_observed:
             return T_cam
         crit = reg.ICPConvergenceCriteria(cfg.icp_relative, cfg.icp_relative, cfg.colour_iterations)
