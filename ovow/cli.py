@@ -287,6 +287,8 @@ def _timing_table(timings: dict, n_frames: int) -> str:
     lines = [f"  {'stage':<10} {'seconds':>8} {'share':>6}"]
     lines += [f"  {k:<10} {v:8.2f} {100 * v / total:5.1f}%" for k, v in rows]
     lines.append(f"  {'total':<10} {total:8.2f}   ({total / max(n_frames, 1):.3f} s/frame, {n_frames} frames)")
+    if sum(v for _, v in rows) > total:
+        lines.append("  (per-object stages are summed over objects, which are built in parallel: shares add up to over 100 %)")
     return "\n".join(lines)
 
 

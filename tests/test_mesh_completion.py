@@ -31,12 +31,13 @@ def _slab() -> Mesh:
     return _solid(manifold3d.Manifold.cube([3.0, 3.0, 0.02], True).translate([0, 0, -0.01]))
 
 
+# positional segments: manifold3d 3.x names the argument circular_segments, 4.x quality
 def _tube(radius=0.04, height=0.09, wall=0.005, floor=0.0) -> Mesh:
     """An upright cylinder with a cavity from the top down to ``floor`` (0: a through hole), base at z = 0."""
     import manifold3d
 
-    outer = manifold3d.Manifold.cylinder(height, radius, circular_segments=64)
-    hole = manifold3d.Manifold.cylinder(height, radius - wall, circular_segments=64).translate([0, 0, floor])
+    outer = manifold3d.Manifold.cylinder(height, radius, -1.0, 64)
+    hole = manifold3d.Manifold.cylinder(height, radius - wall, -1.0, 64).translate([0, 0, floor])
     return _solid(outer - hole)
 
 
@@ -137,7 +138,7 @@ def _vessel(radius=0.045, height=0.1, neck=0.02, wall=0.005) -> Mesh:
     import manifold3d
 
     def cyl(h, r, z):
-        return manifold3d.Manifold.cylinder(h, r, circular_segments=64).translate([0, 0, z])
+        return manifold3d.Manifold.cylinder(h, r, -1.0, 64).translate([0, 0, z])
 
     body = cyl(height, radius, 0.0) + cyl(0.03, neck, height)
     hollow = cyl(height - 2 * wall, radius - wall, wall) + cyl(0.03 + wall, neck - wall, height - wall)
@@ -175,7 +176,7 @@ def test_a_foot_hidden_behind_a_nearer_object_is_filled_down_to_the_support():
     """A can whose lower half a box in front hides stands on the support: it is not cut at its visible bottom."""
     import manifold3d
 
-    can = _solid(manifold3d.Manifold.cylinder(0.1, 0.035, circular_segments=64).translate([-0.04, 0.0, 0.0]))
+    can = _solid(manifold3d.Manifold.cylinder(0.1, 0.035, -1.0, 64).translate([-0.04, 0.0, 0.0]))
     box = _box([0.05, 0.12, 0.06])
     box = Mesh(box.vertices + [0.05, 0.0, 0.0], box.faces)
     camera = _camera(target=(0.0, 0.0, 0.05), azimuth=0.0, elevation=25.0)

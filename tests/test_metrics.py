@@ -161,7 +161,7 @@ def test_rotation_error_since_frame_0():
     assert m["trans_err_cm"] == pytest.approx(0.0, abs=0.05)
     poses[1:-1] = gt.instances[0].poses[1:-1]  # only the last frame off: the median ignores it
     m = evaluate(gt, gt.with_instances([dataclasses.replace(gt.instances[0], poses=poses)]))
-    assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-4)  # arccos near 1 resolves only ~1e-6 deg
 
 
 def test_rotationally_symmetric_objects_are_left_out_of_rotation_error():

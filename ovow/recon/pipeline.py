@@ -15,7 +15,10 @@ times), then runs:
 5. **assemble** (:func:`ovow.physics.assemble.assemble`) onto a gravity-aligned ground,
    unless switched off.
 
-Every stage's time goes to ``scene.meta["recon"]["timings"]`` (seconds); what was dropped,
+Objects are meshed, tracked and classified ``ReconConfig.workers`` at a time, in threads.
+Every stage's time goes to ``scene.meta["recon"]["timings"]`` (seconds; the per-object
+stages mesh, track, motion and deform are summed over objects, so with two workers they can
+add up to more than ``total``, the wall-clock time); what was dropped,
 held or fallen back on goes to ``scene.meta["recon"]["warnings"]``. Results are cached by
 content (:mod:`ovow.recon.cache`).
 """
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -63,6 +67,9 @@ class ReconConfig:
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
     cache: bool = True  #: look up / store results in the stage-output cache
     cache_dir: str | None = None  #: cache folder; None = $OVOW_CACHE/recon or ~/.cache/ovow/recon
+    #: objects meshed, tracked and classified at once, in threads (Open3D's ray casting and registration and
+    #: NumPy release the GIL; the frames are shared read-only). Results do not depend on it
+    workers: int = 2
 
     def backend_names(self) -> dict[str, str]:
         names = default_backends()
@@ -73,9 +80,13 @@ class ReconConfig:
 
     def key_parts(self) -> dict:
         """What decides the result (the cache settings do not)."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("cache", "cache_dir")}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+             if f.name not in ("cache", "cache_dir", "workers")}
         d["backends"] = self.backend_names()
         return d
+
+
+_TIMINGS_LOCK = threading.Lock()
 
 
 class _MemorySequence(Sequence):
@@ -256,7 +267,8 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
         try:
             return fn(*args, **kwargs)
         finally:
-            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+            with _TIMINGS_LOCK:  # instances are built in parallel threads
+                timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
     mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support, config=config.mesh)
     result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, pose_anchor, config=config.track)
@@ -406,13 +418,24 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
     if support is None:
         warnings.append("no support plane found; meshes are not filled down to a surface")
     instances, records = [], {}
-    for tr in progress(dec.tracks, "objects", total=len(dec.tracks)):
-        sup = _support_for(tr, dec.tracks, seq, camera, support)
+    supports = [_support_for(tr, dec.tracks, seq, camera, support) for tr in dec.tracks]
+
+    def build(job):
+        tr, sup = job
         try:
-            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support)
+            return _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support)
         except ReconstructionError as exc:
-            warnings.append(f"{tr.label}: dropped, {exc}")
+            return exc
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, config.workers)) as pool:
+        built = list(progress(pool.map(build, zip(dec.tracks, supports)), "objects", total=len(dec.tracks)))
+    for tr, sup, result in zip(dec.tracks, supports, built):  # in the tracks' order, whatever finished first
+        if isinstance(result, ReconstructionError):
+            warnings.append(f"{tr.label}: dropped, {result}")
             continue
+        inst, rec = result
         rec["stacked"] = sup is not support
         instances.append(inst)
         records[tr.label] = rec
