@@ -8,7 +8,9 @@ Target: 108 frames of 512 x 512 RGB-D with 3-5 objects, <= 0.25 s per frame end 
 
 Scenes come from ``ovow.synth.generate`` (seeded) into a temporary folder. Every run is a
 fresh process (so peak RSS is that run's alone) with the recon cache off. Prints the
-median over runs of each stage's seconds, the total, seconds per frame and peak RSS.
+median over runs of each stage's seconds, the total, seconds per frame and peak RSS. The
+per-object stages (mesh, track, motion, deform) are summed over objects, which the pipeline
+builds ``ReconConfig.workers`` at a time: they can add up to more than the wall-clock total.
 """
 
 from __future__ import annotations

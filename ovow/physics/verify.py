@@ -124,7 +124,7 @@ class StabilityReport:
         lines += [f"problem: {p}" for p in self.problems]
         lines.append(
             f"simulation stability: {'STABLE' if self.stable else 'UNSTABLE'} "
-            f"(every object within {100 * t.get('max_displacement', 0):g} cm / {t.get('max_rotation_deg', 0):g} deg, no warnings)"
+            f"(stable = every object within {100 * t.get('max_displacement', 0):g} cm / {t.get('max_rotation_deg', 0):g} deg, no warnings)"
         )
         lines.append(
             f"valid scene: {'VALID' if self.valid else 'INVALID'} "
