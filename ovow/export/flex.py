@@ -195,21 +195,20 @@ def rest_shape(instance: Instance, frame: int) -> Mesh:
     return instance.mesh.with_vertices(instance.vertices[frame])
 
 
-def node_displacements(instance: Instance, points: np.ndarray, config: FlexConfig, rest: np.ndarray | None = None) -> np.ndarray:
+def node_displacements(instance: Instance, points: np.ndarray, rest: np.ndarray, config: FlexConfig) -> np.ndarray:
     """(T, N, 3) node displacements (object frame, metres) that reproduce each frame's surface.
 
     ``points`` are the flex's tetrahedra points, ``rest`` (V, 3) the surface they were made
-    from (:func:`rest_shape`; None: the template ``instance.mesh``). Least squares of the
+    from (:func:`rest_shape`). Least squares of the
     interpolated rest surface against ``instance.vertices[t]``, solved as a global affine fit
     plus the minimum-norm correction, so nodes that no surface vertex constrains follow the
     affine part (and affine deformations are exact).
     """
     lo, hi = points.min(axis=0), points.max(axis=0)
     nodes = node_grid(lo, hi, config)
-    template = instance.mesh.vertices if rest is None else rest
-    W = interpolation_weights(template, lo, hi, config)
+    W = interpolation_weights(rest, lo, hi, config)
     W_pinv = np.linalg.pinv(W)
-    X = np.hstack([template, np.ones((len(template), 1))])
+    X = np.hstack([rest, np.ones((len(rest), 1))])
     out = np.empty((instance.n_frames, len(nodes), 3))
     for t in range(instance.n_frames):
         target = instance.vertices[t]

@@ -457,7 +457,7 @@ def _add_keyframes(spec, scene: Scene, names, flex_nodes, cam_pos, cam_quat, con
             mpos[:, mid] = inst.poses[:, :3, 3]
             mquat[:, mid] = _quat_wxyz(inst.poses[:, :3, :3])
             points, rest = flex_nodes[name]
-            disp = node_displacements(inst, points, config.flex, rest=rest)
+            disp = node_displacements(inst, points, rest, config.flex)
             vel = np.gradient(disp, 1.0 / scene.fps, axis=0) if T > 1 else np.zeros_like(disp)
             fid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, name)
             adr0 = model.flex_nodeadr[fid]

@@ -211,6 +211,21 @@ def _seam_bend(a: np.ndarray, b: np.ndarray, points: np.ndarray, normals: np.nda
     return float(bend) if (n[1] - n[0]) @ (c[1] - c[0]) < 0 else -float(bend)
 
 
+class _Joined:
+    """Union-find over part ids: ``join(part, host)`` puts ``part``'s group under ``host``'s root."""
+
+    def __init__(self, ids):
+        self.parent = {i: i for i in ids}
+
+    def root(self, i):
+        while self.parent[i] != i:
+            i = self.parent[i]
+        return i
+
+    def join(self, part, host) -> None:
+        self.parent[self.root(part)] = self.root(host)
+
+
 def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
                      ) -> list[np.ndarray]:
     """One component mask split into objects: colour regions joined unless distinct and meeting at a concave seam.
@@ -226,17 +241,11 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
         return [comp]
     masks = [regions == i for i in range(1, n + 1)]
     means = [colour_of(lab[m]) for m in masks]
-    parent = list(range(n))
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
+    joined = _Joined(range(n))
     for i in range(n):
         grown = ndimage.binary_dilation(masks[i], iterations=2)
         for j in {int(x) - 1 for x in np.unique(regions[grown]) if x and x - 1 > i}:
-            if root(i) == root(j):
+            if joined.root(i) == joined.root(j):
                 continue
             delta = np.linalg.norm(means[i] - means[j])
             bend = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
@@ -248,10 +257,10 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
             min_bend = cfg.colour_crease_deg * cfg.colour_split_delta / max(delta, 1e-6)
             if bend is not None and delta >= cfg.colour_split_delta and bend >= min_bend:
                 continue
-            parent[root(j)] = root(i)
+            joined.join(j, i)
     groups: dict[int, np.ndarray] = {}
     for i, m in enumerate(masks):
-        groups[root(i)] = groups.get(root(i), np.zeros_like(comp)) | m
+        groups[joined.root(i)] = groups.get(joined.root(i), np.zeros_like(comp)) | m
     return list(groups.values())
 
 
@@ -349,20 +358,14 @@ def _join_occluded(labels: np.ndarray, cam_pts: np.ndarray, height: np.ndarray, 
         return labels
     depth = cam_pts[..., 2]
     colour = {i: colour_of(lab[labels == i]) for i in ids}
-    parent = {i: i for i in ids}
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
+    joined = _Joined(ids)
     nearest = {}
     for i in ids:
         dist, idx = ndimage.distance_transform_edt(labels != i, return_indices=True)
         nearest[i] = (dist, idx)
     for a in ids:
         for b in ids:
-            if b <= a or root(a) == root(b) or np.linalg.norm(colour[a] - colour[b]) >= cfg.colour_split_delta:
+            if b <= a or joined.root(a) == joined.root(b) or np.linalg.norm(colour[a] - colour[b]) >= cfg.colour_split_delta:
                 continue
             dist, idx = nearest[b]
             rows, cols = np.nonzero(labels == a)
@@ -383,10 +386,10 @@ def _join_occluded(labels: np.ndarray, cam_pts: np.ndarray, height: np.ndarray, 
             seen = (on == 0) & (height[line[:, 0], line[:, 1]] > cfg.core_height) & (
                 np.abs(z - 0.5 * (depth[pa] + depth[pb])) < cfg.amodal_depth)
             if front.any() and (front | seen).mean() >= cfg.amodal_cover:
-                parent[root(b)] = root(a)
+                joined.join(b, a)
     lut = np.zeros(labels.max() + 1, np.int32)
     for i in ids:
-        lut[i] = root(i)
+        lut[i] = joined.root(i)
     return lut[labels]
 
 
@@ -549,19 +552,14 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         ring_px = grown & ~own
         enclosed[i] = (labels[sl][ring_px] > 0).mean() >= cfg.enclosed_share if ring_px.any() else False
         borders[i] = int((grown & on_support[sl]).sum()) >= cfg.min_support_contact
-    parent = {i: i for i in stats}
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
+    joined = _Joined(stats)
+    root = joined.root
     for i in sorted(stats, key=lambda i: stats[i][1]):
         lo, hi = stats[i]
         hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta]
         if hosts:
-            parent[root(i)] = root(max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
+            joined.join(i, max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
     area = {i: int((labels == i).sum()) for i in stats}
     for i in stats:
         # a smaller part of the host's colour, no higher (or as high as a rim: a tray's rim cut off from
@@ -571,14 +569,14 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
                  and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop]
         if hosts and root(i) != root(hosts[0]):
-            parent[root(i)] = root(max(hosts, key=lambda j: area[j]))
+            joined.join(i, max(hosts, key=lambda j: area[j]))
     for i in stats:
         if enclosed[i]:  # a part surrounded by others (a tray's floor inside its rim pieces) joins them all
             for j in adjacent[i]:
                 # ... if no higher than them: what rises above its surroundings stands on them (a can on a board)
                 if (root(j) != root(i) and stats[i][1] <= stats[j][1] + cfg.nest_tol
                         and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta):
-                    parent[root(j)] = root(i)
+                    joined.join(j, i)
     # a round object's lowest visible point can be well above its contact: relative to its top too
     reach = {i: max(cfg.touch_height, min(cfg.touch_fraction * stats[i][1], cfg.touch_max)) for i in stats}
     grounded = {i for i in stats if stats[i][0] < reach[i] and borders[i] and over[i]}

@@ -89,6 +89,12 @@ class MotionConfig:
     #: compressed sponge or a bent slab frees whole regions. 0 counts the outline too
     free_space_edge_px: int = 2
 
+    def tau_shape_for(self, extent: float, still: bool = False) -> float:
+        """m: the rise of the rigid-fit residual that means deformation for an object of size ``extent`` (m)."""
+        if still:
+            return max(self.tau_shape_still, self.tau_shape_still_rel * extent)
+        return max(self.tau_shape, self.tau_shape_rel * extent)
+
 
 @dataclass(frozen=True)
 class MotionEvidence:
@@ -271,7 +277,7 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     d_rise, f_rise = _rise(distance, free, anchor)
     with np.errstate(invalid="ignore"):
         d_ref, f_ref = np.nanmax(distance - d_rise), np.nanmax(free - f_rise)  # the reference frames' values
-    tau_still = max(config.tau_shape_still, config.tau_shape_still_rel * float(np.linalg.norm(np.ptp(vertices, axis=0))))
+    tau_still = config.tau_shape_for(float(np.linalg.norm(np.ptp(vertices, axis=0))), still=True)
     for t in np.flatnonzero(near & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))):
         d, f = _fit(scene, seq[t].depth, masks[t], camera.K[t], camera.camera_to_world(t), poses[anchor], vertices,
                     eye_anchor, config, rng)
@@ -381,10 +387,10 @@ def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, ext
     seen = np.isfinite(distance)
     if not seen.any():
         return False
-    tau = max(config.tau_shape, config.tau_shape_rel * extent)
+    tau = config.tau_shape_for(extent)
     d_rise, f_rise = (np.nan_to_num(x[seen], nan=0.0) for x in _rise(distance, free_space, anchor))
     over = (d_rise > tau) | (f_rise > config.tau_free_space)
     if still is not None:
-        tau_still = max(config.tau_shape_still, config.tau_shape_still_rel * extent)
+        tau_still = config.tau_shape_for(extent, still=True)
         over |= np.asarray(still, bool)[seen] & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))
     return int(over.sum()) >= max(config.shape_min_frames, config.shape_share * seen.sum())

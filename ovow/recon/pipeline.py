@@ -29,6 +29,7 @@ import dataclasses
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -426,8 +427,6 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
             return _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support)
         except ReconstructionError as exc:
             return exc
-
-    from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max(1, config.workers)) as pool:
         built = list(progress(pool.map(build, zip(dec.tracks, supports)), "objects", total=len(dec.tracks)))

@@ -96,7 +96,7 @@ def _poses(track: np.ndarray) -> np.ndarray:
     return np.stack([make_pose(t=p) for p in track])
 
 
-def build_setup(kind: str, rng: np.random.Generator, n_frames: int, fps: float = 30.0) -> Setup:
+def build_setup(kind: str, rng: np.random.Generator, n_frames: int, fps: float) -> Setup:
     """Geometry and kinematics of one deformable set-up (``ball`` | ``slab`` | ``sponge``)."""
     import trimesh
     from scipy.spatial import Delaunay
@@ -136,9 +136,9 @@ def build_setup(kind: str, rng: np.random.Generator, n_frames: int, fps: float =
         x = 0.5 * length - 0.025  # under the end, inside it so the lifted end cannot slip off
         # the lifter's top rises from the ground to just above the block's top: the end bends up past level,
         # no faster than LIFTER_SPEED (a short clip lifts less: 16 frames at full height, 0.27 m/s, flung the slab 20 cm up)
-        rise = block[2] + 0.01 - LIFTER_HEIGHT
-        rise = min(rise, LIFTER_SPEED * 0.35 * n_frames / fps)
-        track = _track(n_frames, [x, 0, LIFTER_HEIGHT / 2], [x, 0, LIFTER_HEIGHT / 2 + rise], 0.1, 0.45, back=0.6)
+        u0, u1 = 0.1, 0.45  # the share of the clip the lift takes
+        rise = min(block[2] + 0.01 - LIFTER_HEIGHT, LIFTER_SPEED * (u1 - u0) * n_frames / fps)
+        track = _track(n_frames, [x, 0, LIFTER_HEIGHT / 2], [x, 0, LIFTER_HEIGHT / 2 + rise], u0, u1, back=0.6)
         lifter = Part("lifter", _box(lifter_size), _poses(track), moving=True)
         pos = (0, 0, block[2] + thick / 2 + 0.003)
         return Setup(kind, _flexcomp(kind, body, pos), 0.15, [support, lifter], radius=0.55 * length, pre_roll=SLAB_PRE_ROLL)
