@@ -226,3 +226,60 @@ def test_a_pinched_level_set_is_retried_smoothed(monkeypatch):
     verts, faces = M._surface(grid, occ.ravel(), np.zeros(n, np.float32), np.zeros(n, bool), M.MeshConfig())
     assert len(fields) == 2 and not np.array_equal(fields[0], fields[1])  # the retry saw a smoothed field
     assert edges_watertight(faces) and len(verts) > 0
+
+
+@pytest.fixture(scope="module")
+def board_on_block():
+    """A 30 x 6 x 2 cm board lying across a 5 x 10 x 6.8 cm block, seen once from the front and above:
+    the block's top is under the board, the board's underside is hidden."""
+    import trimesh
+
+    block = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.05, 0.10, 0.068])))
+    board = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.30, 0.06, 0.02])))
+    poses = np.stack([make_pose(t=[0, 0, 0.034])[None], make_pose(t=[0, 0, 0.078])[None]])
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    camera = Camera(K[None], look_at([0.0, -0.5, 0.38], [0, 0, 0.05])[None], 256, 256)
+    return [block, board], poses, camera, _render([block, board], poses, camera)
+
+
+def test_hidden_middle_of_a_block_under_a_board_holds_the_board_up(board_on_block):
+    """What rests on an object hides its top; the space under it, within where the object was seen, is
+    the object's (MeshConfig.resting_tol_voxels). Without it the block is its front face and a wedge."""
+    meshes, poses, camera, seq = board_on_block
+    masks = _masks(seq, 0)
+    ious = {}
+    for name, config in (("held", MeshConfig()), ("off", MeshConfig(resting_tol_voxels=-np.inf))):
+        mesh, pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground(), config=config)
+        ious[name] = _compare(mesh, pose, meshes[0], poses[0, 0])[0]
+    # the block reaches under the board, not behind it (it is 10 cm deep, the board 6 cm wide): IoU 0.64, was 0.20
+    assert ious["held"] > 0.55 and ious["held"] > ious["off"] + 0.3, ious
+
+
+def test_soft_template_is_only_as_thick_as_its_seen_side(board_on_block):
+    """A soft object's template (MeshConfig.soft_template) is not filled down towards the table under it."""
+    meshes, poses, camera, seq = board_on_block
+    masks = _masks(seq, 1)
+    heights = {}
+    for soft in (False, True):
+        mesh, pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground(), config=MeshConfig(soft_template=soft))
+        assert mesh.watertight
+        heights[soft] = float(np.ptp(transform(mesh.vertices, pose)[:, 2]))
+    # 2 cm thick: 2.6 cm as a soft template, 3.8 cm filled down like a rigid object
+    assert heights[True] < 0.03 < heights[False], heights
+
+
+def test_soft_template_of_a_ball_still_reaches_the_ground():
+    """The seen-thickness rule leaves alone what stands on the support: a ball's contact patch is hidden
+    below its lowest seen point, and the template is filled down to the ground there."""
+    import trimesh
+
+    ball = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.icosphere(subdivisions=3, radius=0.05)))
+    poses = make_pose(t=[0, 0, 0.05])[None, None]
+    K = np.array([[300.0, 0, 96], [0, 300.0, 96], [0, 0, 1]])
+    camera = Camera(K[None], look_at([0.0, -0.45, 0.32], [0, 0, 0.05])[None], 192, 192)
+    seq = _render([ball], poses, camera)
+    mesh, pose = reconstruct_mesh(seq, camera, _masks(seq, 0), 0, support=Ground(),
+                                  config=MeshConfig(soft_template=True))
+    assert transform(mesh.vertices, pose)[:, 2].min() < 0.005
+    iou, _ = _compare(mesh, pose, ball, poses[0, 0])
+    assert iou > 0.8, iou

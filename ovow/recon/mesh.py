@@ -13,7 +13,13 @@ weights we build the solid from the depth itself, on one voxel grid in the objec
    support plane, so what stays is the visible surface plus everything hidden behind it down
    to the support (objects rest on something). When a nearer object hides the bottom (it rises
    above the visible bottom next to it: it stands in front, not under), the hidden space straight
-   below the seen surface is admitted too, down to the support.
+   below the seen surface is admitted too, down to the support. When something rests on the
+   object and hides its top (its lowest edge lies on our top, along our width), the hidden space
+   under it, below our top and within our width across the view, is the object's and stays
+   whatever the completion says: a block under a slab holds the slab up.
+   A soft object's template (``soft_template``) takes none of this: it is only as thick as its
+   seen side shows, nothing lower than the lowest seen point along each slice of sight unless
+   that point is near the support.
 3. **Completion of the hidden side** (:mod:`ovow.recon.completion`). A single view leaves a
    "shadow" wedge behind the object and hides cavities behind its own walls. Objects resting on
    a support are, as a rule, symmetric under a half turn about a vertical axis, so the hidden
@@ -79,6 +85,16 @@ class MeshConfig:
     #: ... when what hides it rises this far above the visible bottom next to it: a can on a book sees the
     #: book's top in front of its base at its own bottom height (it rests there), a vase in front is higher
     foot_occluder_voxels: float = 2.0
+    #: space hidden under an object that rests on ours (its lowest seen edge within this many voxels of our
+    #: highest seen point, nothing of it lower) is ours, down from our top, within our width across the view:
+    #: a block under a slab showed its front face only and came out a thin wedge that tipped over
+    #: (suite deformable seed 4); whatever the completion says, it holds up what rests on it
+    resting_tol_voxels: float = 2.0
+    #: a soft object's template (the pipeline re-meshes deformables with this on) is only as thick as its
+    #: seen side shows: no space another object hides (a slab on a block grew into the block), no filled
+    #: foot, and nothing lower than the lowest seen point along the same line of sight (the front face of a
+    #: slab shows its thickness; filled down towards the table it came out 6.3 cm thick against 4.6)
+    soft_template: bool = False
     cavity_floor: float = 0.006  #: a continued cavity stops this high above the support (a cup's hidden floor)
     #: a cavity seen through an opening is grown under the whole hidden wall (a vase's belly) when the
     #: wall at the opening is at most this thick (cups, vases, pipes 4-6 mm; a torus's hole: its 2-4 cm tube)
@@ -134,10 +150,12 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
     grid = _Grid.around(anchor_pts, up, plane_d, config)
-    occ, field, observed, foreign = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d,
-                                                    anchor_pts, config)
+    occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
+                                                             plane_d, anchor_pts, config)
+    if config.soft_template:
+        occ &= ~_below_seen_bottom(grid, anchor_pts, up, plane_d, invert_se3(ref_to_cam[anchor])[:3, 3])
     if config.symmetric_completion:
-        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config)
+        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
     colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
@@ -307,8 +325,9 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     """Occupancy (not carved, in the anchor mask frustum, above the support), TSDF and observed flags.
 
     Returns flat arrays over the grid: ``occ (N,) bool``, ``tsdf (N,) float32`` (in units of the
-    truncation, negative behind the surface), ``observed (N,) bool`` (TSDF has weight) and
-    ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view).
+    truncation, negative behind the surface), ``observed (N,) bool`` (TSDF has weight),
+    ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view) and
+    ``held_up (N,) bool`` (in ``occ`` under an object resting on ours: kept by the completion).
     """
     cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
     top = float(np.max(anchor_pts @ up))  # highest seen point, along up
@@ -332,20 +351,34 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     d0 = seq[anchor].depth[r, c]
     margin = config.carve_margin_voxels * grid.voxel
     behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
-    admitted = frustum[r, c] | ((outline[r, c] > 0) & behind)
-    if plane_d is not None and config.hidden_foot and _foot_hidden_in_front(
+    admitted = frustum[r, c] | ((outline[r, c] > 0) & behind & (not config.soft_template))
+    if plane_d is not None and config.hidden_foot and not config.soft_template and _foot_hidden_in_front(
             seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts, up, plane_d, margin,
             config.foot_occluder_voxels * grid.voxel):
         # what rests on the support stands on its own footprint: hidden space straight below the seen
         # surface is ours too, though it projects outside the mask (a can's foot behind a vase)
         admitted |= behind & _under_seen(pts[inside], anchor_pts, up, grid.voxel)
+    held = np.zeros(len(r), bool)
+    if not config.soft_template:
+        on_top = _resting_on_top(seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts,
+                                 up, config.resting_tol_voxels * grid.voxel)
+        if len(on_top):
+            below_top = pts[inside] @ up.astype(np.float32) <= top
+            # ... straight back along the line of sight from our seen width, not the whole footprint of a
+            # slab lying across us
+            lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
+            u_seen, u = anchor_pts @ lateral, pts[inside] @ lateral
+            held = (behind & below_top & (u >= u_seen.min()) & (u <= u_seen.max())
+                    & _under_seen(pts[inside], on_top, up, grid.voxel))
+            log.debug("something rests on the object: %d hidden voxels under it are held up", int(held.sum()))
+            admitted |= held
     # outside our own mask (hidden by another object, or in the dilation ring next to one) only up to
     # our highest seen point: what hides the space above is resting on us (a mug on a book)
     by_other = admitted & (mask0[r, c] == 0)
     over = by_other & (pts[inside] @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
     admitted &= ~over
     inside[inside] = admitted
-    by_other = by_other[admitted]
+    by_other, held = by_other[admitted], held[admitted]
     cand, pts = cand[inside], pts[inside]
 
     trunc = config.trunc_voxels * grid.voxel
@@ -385,7 +418,9 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
         )
     foreign = np.zeros(n, bool)
     foreign[cand[by_other & ~carved]] = True
-    return occ, tsdf, observed, foreign
+    held_up = np.zeros(n, bool)
+    held_up[cand[held & ~carved]] = True
+    return occ, tsdf, observed, foreign, held_up
 
 
 def _foot_hidden_in_front(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray,
@@ -432,6 +467,95 @@ def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: flo
     under = np.zeros(len(points), bool)
     under[ok] = foot[ij[ok, 0], ij[ok, 1]]
     return under & (points @ up <= float(np.max(seen @ up)))
+
+
+def _across_view(seen: np.ndarray, up: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """Unit horizontal direction across the line of sight from ``eye`` to the ``seen`` points."""
+    ahead = seen.mean(axis=0) - eye
+    ahead -= (ahead @ up) * up
+    return np.cross(up, ahead / max(np.linalg.norm(ahead), 1e-9))
+
+
+def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray, seen: np.ndarray,
+                    up: np.ndarray, tol: float) -> np.ndarray:
+    """Seen points (fusion frame) of what rests on the object: empty when nothing does.
+
+    Candidates are the pixels near the mask whose points lie within the object's width across the
+    view and no lower than its top; a connected region of them rests on the object when its lowest
+    edge (its lowest point within ``tol`` of the object's highest seen point, none lower) touches the
+    object's seen surface along at least a quarter of the object's width. Something standing behind the object shows its lowest
+    point higher (the line of sight over the object's top edge meets it further up) or, close behind,
+    touches that line in one spot; something standing in front reaches lower.
+    """
+    cv2 = require("cv2", "connected regions in the mesh stage", "opencv-python-headless")
+
+    lateral = _across_view(seen, up, invert_se3(ref_to_cam)[:3, 3])
+    u_seen, top = seen @ lateral, float(np.max(seen @ up))
+    size = int(np.sqrt(mask.sum()))  # a region further away than the object is wide is not on it
+    near = (cv2.dilate(mask.astype(np.uint8), np.ones((2 * size + 1,) * 2, np.uint8)) > 0) & ~mask & (depth > 0)
+    cam_pts, pixels = backproject(depth, K, near)
+    pts, (rows, cols) = transform(cam_pts, invert_se3(ref_to_cam)), pixels.T
+    u, h = pts @ lateral, pts @ up
+    keep = (u >= u_seen.min()) & (u <= u_seen.max()) & (h >= top - tol)
+    if keep.sum() < 20:
+        return np.zeros((0, 3))
+    image = np.zeros(mask.shape, np.uint8)
+    image[rows[keep], cols[keep]] = 1
+    count, labels = cv2.connectedComponents(image, connectivity=8)
+    touching = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    label_of = labels[rows[keep], cols[keep]]
+    from scipy.spatial import cKDTree
+
+    seen_tree, width = cKDTree(seen), float(np.ptp(u_seen))
+    on_top = []
+    for k in range(1, count):
+        region = label_of == k
+        if region.sum() < 20 or not (touching & (labels == k)).any():
+            continue
+        # resting: its lowest edge lies on our top, touching our seen surface, across a good share of our
+        # width (what stands close behind meets the line of sight over our top edge in one spot, not along
+        # it; measured on suite 4d seeds 1-5: spans 0-0.15 for neighbours, 0.28-0.92 for what rests on us)
+        p_region, h_region = pts[keep][region], h[keep][region]
+        # its lowest edge is a row of pixels, a small share of the region: the 10th lowest point
+        lowest = np.partition(h_region, 9)[9]
+        if not top - 0.5 * tol <= lowest <= top + tol:
+            continue
+        edge = p_region[h_region <= top + 2 * tol]  # a bent slab touches a block's edges, its middle a little higher
+        edge = edge[seen_tree.query(edge, distance_upper_bound=2 * tol)[0] <= 2 * tol]
+        if len(edge) >= 10 and np.ptp(edge @ lateral) >= 0.25 * width:
+            on_top.append(p_region)
+    return np.concatenate(on_top) if on_top else np.zeros((0, 3))
+
+
+def _below_seen_bottom(grid: _Grid, seen: np.ndarray, up: np.ndarray, plane_d: float | None,
+                       eye: np.ndarray) -> np.ndarray:
+    """(N,) bool: voxels lower than the lowest seen point in their slice of sight or the two next to it.
+
+    A slice holds the points at one lateral position across the anchor camera's horizontal viewing
+    direction; what the camera sees lowest in it (a slab's front bottom edge) is taken as the bottom of
+    the hidden part behind it too. Slices with no seen point are not constrained, nor are those whose
+    lowest seen point is near the support: what stands on it is filled down to it (a ball's contact
+    patch is hidden below the lowest point a camera from above sees, 0.18 r up at 35 deg elevation).
+    """
+    from scipy import ndimage
+
+    lateral = _across_view(seen, up, eye)
+    u_seen, h_seen = seen @ lateral, seen @ up
+    lo = u_seen.min() - grid.voxel
+    bins = np.floor((u_seen - lo) / grid.voxel).astype(np.int64)
+    floor = np.full(bins.max() + 2, np.inf)
+    np.minimum.at(floor, bins, h_seen)
+    floor = ndimage.minimum_filter1d(floor, 3)  # a neighbouring slice's lower edge is within a voxel
+    free = ~np.isfinite(floor)
+    if plane_d is not None:
+        free |= floor + plane_d < max(2 * grid.voxel, 0.3 * float(np.ptp(h_seen)))
+    floor[free] = -np.inf
+    centers = grid.centers(np.arange(int(np.prod(grid.shape))))
+    b = np.floor((centers @ lateral - lo) / grid.voxel).astype(np.int64)
+    inside = (b >= 0) & (b < len(floor))
+    below = np.zeros(len(centers), bool)
+    below[inside] = centers[inside] @ up < floor[b[inside]]
+    return below
 
 
 # --------------------------------------------------------------------------- surface

@@ -25,12 +25,11 @@ content (:mod:`ovow.recon.cache`).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -81,7 +80,7 @@ class ReconConfig:
 
     def key_parts(self) -> dict:
         """What decides the result (the cache settings do not)."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self)
              if f.name not in ("cache", "cache_dir", "workers")}
         d["backends"] = self.backend_names()
         return d
@@ -292,6 +291,10 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
+        # the first mesh was completed like a rigid object's (filled down to its support); a soft
+        # template is only as thick as its seen side shows (MeshConfig.soft_template)
+        mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
+                                  config=replace(config.mesh, soft_template=True))
         deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor, support=ground)
         poses, vertices = deformed.poses, deformed.vertices
     inst = Instance(tr.label, motion, mesh, poses, vertices=vertices, description=tr.description)
@@ -340,7 +343,7 @@ def reconstruct(source, config: ReconConfig | None = None, *, intrinsics=None, d
         changes["assemble"] = bool(assemble)
     if cache is not None:
         changes["cache"] = bool(cache)
-    config = dataclasses.replace(config, **changes)
+    config = replace(config, **changes)
     names = config.backend_names()
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
