@@ -76,11 +76,25 @@ def test_the_split_is_the_same_in_any_world_frame():
         assert x.mesh.volume == pytest.approx(y.mesh.volume, rel=5e-3)  # up to the directions sampled
 
 
-def test_apart_touching_or_deforming_objects_are_left_alone():
+def test_apart_or_touching_objects_are_left_alone():
     a = _box("box_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
     b = _box("box_1", (0.1, 0.1, 0.1), (0.1, 0, 0.05))  # faces touch, nothing shared
-    m = trimesh.creation.box((0.1, 0.1, 0.1))
-    c = Instance("box_2", "deformable", Mesh(m.vertices, m.faces), make_pose(t=(0.02, 0, 0.05))[None].repeat(3, 0),
-                 vertices=np.repeat(np.asarray(m.vertices)[None], 3, 0))
-    out, notes = resolve_overlaps([a, b, c], Ground())
-    assert out == [a, b, c] and notes == []
+    out, notes = resolve_overlaps([a, b], Ground())
+    assert out == [a, b] and notes == []
+
+
+def test_a_solid_object_gives_way_to_a_deformable():
+    """A deformable keeps its one topology; the block it lies in at frame 0 is cut to its underside."""
+    block = _box("block_0", (0.05, 0.1, 0.068), (0, 0, 0.034))
+    m = trimesh.creation.box((0.3, 0.06, 0.02))
+    poses = make_pose(t=(0, 0, 0.073))[None].repeat(3, 0)  # its underside 5 mm inside the block's top
+    slab = Instance("slab_1", "deformable", Mesh(m.vertices, m.faces), poses,
+                    vertices=np.repeat(np.asarray(m.vertices)[None], 3, 0))
+    out, notes = resolve_overlaps([block, slab], Ground())
+    assert out[1] is slab and len(notes) == 1 and "block_0 cut by slab_1" in notes[0]
+    w = out[0].world_vertices(0)
+    # it ends on the slab's underside (6.3 cm) and keeps its top (6.8 cm) where the slab does not reach
+    inside = trimesh.Trimesh(w, out[0].mesh.faces).contains([[0, 0, 0.062], [0, 0, 0.065], [0, 0.04, 0.066]])
+    assert inside.tolist() == [True, False, True]
+    assert out[0].mesh.volume == pytest.approx(block.mesh.volume - 0.05 * 0.06 * 0.005, rel=1e-5)
+    assert out[0].mesh.watertight

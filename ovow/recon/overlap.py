@@ -23,6 +23,11 @@ and a simulator then pushes them apart violently. The shared volume ``I = A & B`
 Static objects are compared at their one pose; a mover is compared with the others at
 the first frame, where the exported model starts (a mover's completion that runs into a
 neighbour there runs into it at every frame it passes).
+
+A **deformable** keeps its one topology for every frame, so where it shares volume with a
+static or rigid object at the first frame, the solid one gives way: it becomes
+``it - deformable`` (a block whose hidden top was completed up to the slab lying on it ends on
+the slab's underside; the flex would otherwise start 5-8 mm inside it and be thrown off).
 """
 
 from __future__ import annotations
@@ -158,7 +163,7 @@ def resolve_overlaps(
     """Rigid and static instances with shared volume at the first frame, made to touch instead.
 
     Returns the new instance list (same order) and a note per change made or refused.
-    Deformables are left alone (their shape changes from frame to frame).
+    Deformables keep their mesh; a solid object sharing volume with one at the first frame is cut by it.
     """
     config = config or OverlapConfig()
     manifold3d = require("manifold3d", "overlap removal")
@@ -193,4 +198,19 @@ def resolve_overlaps(
                 continue
             out[i], out[j] = new_i, new_j
             notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side)")
+    for d in (k for k, inst in enumerate(out) if inst.motion == Motion.DEFORMABLE):
+        for i in solid:
+            wi, wd = _world(out[i]), _world(out[d])
+            if (wi.max(0) < wd.min(0)).any() or (wd.max(0) < wi.min(0)).any():
+                continue
+            mi, md, shared = intersection(wi, out[i].mesh.faces, wd, out[d].mesh.faces, "overlap removal")
+            volume = shared.volume()
+            if volume <= config.min_shared * min(mi.volume(), md.volume()):
+                continue
+            cut = _instance_from(out[i], mi - md)
+            if cut is None:
+                notes.append(f"{out[i].label} and {out[d].label} share {volume * 1e6:.0f} cm^3; the cut failed, left as is")
+                continue
+            out[i] = cut
+            notes.append(f"{out[i].label} cut by {out[d].label} ({volume * 1e6:.0f} cm^3 shared, deformable)")
     return out, notes
