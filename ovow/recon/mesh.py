@@ -481,13 +481,15 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     """Seen points (fusion frame) of what rests on the object: empty when nothing does.
 
     Candidates are the pixels near the mask whose points lie within the object's width across the
-    view and no lower than its top; a connected region of them rests on the object when its lowest
-    edge (its lowest point within ``tol`` of the object's highest seen point, none lower) touches the
-    object's seen surface along at least a quarter of the object's width. Something standing behind the object shows its lowest
-    point higher (the line of sight over the object's top edge meets it further up) or, close behind,
-    touches that line in one spot; something standing in front reaches lower.
+    view and no lower than its top. A connected region of them rests on the object when its lowest
+    point is within ``tol`` of the object's highest seen point (none lower) and its lowest edge
+    touches the object's seen surface along at least a quarter of the object's width. Something
+    standing behind the object shows its lowest point higher (the line of sight over the object's
+    top edge meets it further up) or, close behind, touches that line in one spot; something
+    standing in front reaches lower.
     """
     cv2 = require("cv2", "connected regions in the mesh stage", "opencv-python-headless")
+    from scipy.spatial import cKDTree
 
     lateral = _across_view(seen, up, invert_se3(ref_to_cam)[:3, 3])
     u_seen, top = seen @ lateral, float(np.max(seen @ up))
@@ -504,8 +506,6 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     count, labels = cv2.connectedComponents(image, connectivity=8)
     touching = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     label_of = labels[rows[keep], cols[keep]]
-    from scipy.spatial import cKDTree
-
     seen_tree, width = cKDTree(seen), float(np.ptp(u_seen))
     on_top = []
     for k in range(1, count):
