@@ -283,22 +283,3 @@ def test_soft_template_of_a_ball_still_reaches_the_ground():
     assert transform(mesh.vertices, pose)[:, 2].min() < 0.005
     iou, _ = _compare(mesh, pose, ball, poses[0, 0])
     assert iou > 0.8, iou
-
-
-def test_soft_template_behind_a_lower_object_keeps_its_hidden_bottom():
-    """When something in front hides a soft object's bottom (a sponge behind its pusher), its seen side shows
-    nothing of its thickness there: the template is filled down to the support as a solid's is."""
-    import trimesh
-
-    cube = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.08, 0.08, 0.08])))
-    # a pusher as tall as 0.7 of the cube, 5 mm from it on the side the camera looks from (suite deformable)
-    front = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.04, 0.10, 0.056])))
-    poses = np.stack([make_pose(t=[0, 0, 0.04])[None], make_pose(t=[-0.065, 0, 0.028])[None]])
-    K = np.array([[300.0, 0, 96], [0, 300.0, 96], [0, 0, 1]])
-    camera = Camera(K[None], look_at([-0.35, -0.30, 0.30], [0, 0, 0.04])[None], 192, 192)
-    seq = _render([cube, front], poses, camera)
-    mesh, pose = reconstruct_mesh(seq, camera, _masks(seq, 0), 0, support=Ground(),
-                                  config=MeshConfig(soft_template=True))
-    assert transform(mesh.vertices, pose)[:, 2].min() < 0.005
-    iou, _ = _compare(mesh, pose, cube, poses[0, 0])
-    assert iou > 0.75, iou

@@ -91,10 +91,9 @@ class MeshConfig:
     #: (suite deformable seed 4); whatever the completion says, it holds up what rests on it
     resting_tol_voxels: float = 2.0
     #: a soft object's template (the pipeline re-meshes deformables with this on) is only as thick as its
-    #: seen side shows: no space another object hides (a slab on a block grew into the block) and nothing
-    #: lower than the lowest seen point along the same line of sight (the front face of a slab shows its
-    #: thickness; filled down towards the table it came out 6.3 cm thick against 4.6). Not when something
-    #: in front hides its bottom (``hidden_foot``): a sponge behind its pusher lost its lower part
+    #: seen side shows: no space another object hides (a slab on a block grew into the block), no filled
+    #: foot, and nothing lower than the lowest seen point along the same line of sight (the front face of a
+    #: slab shows its thickness; filled down towards the table it came out 6.3 cm thick against 4.6)
     soft_template: bool = False
     cavity_floor: float = 0.006  #: a continued cavity stops this high above the support (a cup's hidden floor)
     #: a cavity seen through an opening is grown under the whole hidden wall (a vase's belly) when the
@@ -153,6 +152,8 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     grid = _Grid.around(anchor_pts, up, plane_d, config)
     occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
                                                              plane_d, anchor_pts, config)
+    if config.soft_template:
+        occ &= ~_below_seen_bottom(grid, anchor_pts, up, plane_d, invert_se3(ref_to_cam[anchor])[:3, 3])
     if config.symmetric_completion:
         occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
@@ -350,14 +351,10 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     d0 = seq[anchor].depth[r, c]
     margin = config.carve_margin_voxels * grid.voxel
     behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
-    foot_hidden = plane_d is not None and config.hidden_foot and _foot_hidden_in_front(
-        seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts, up, plane_d, margin,
-        config.foot_occluder_voxels * grid.voxel)
-    # a soft template is as thick as its seen side shows, unless something in front hides its bottom
-    # (a sponge behind its pusher): then the seen side shows nothing of its bottom, and it is filled as a solid is
-    seen_thickness = config.soft_template and not foot_hidden
-    admitted = frustum[r, c] | ((outline[r, c] > 0) & behind & (not seen_thickness))
-    if foot_hidden:
+    admitted = frustum[r, c] | ((outline[r, c] > 0) & behind & (not config.soft_template))
+    if plane_d is not None and config.hidden_foot and not config.soft_template and _foot_hidden_in_front(
+            seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts, up, plane_d, margin,
+            config.foot_occluder_voxels * grid.voxel):
         # what rests on the support stands on its own footprint: hidden space straight below the seen
         # surface is ours too, though it projects outside the mask (a can's foot behind a vase)
         admitted |= behind & _under_seen(pts[inside], anchor_pts, up, grid.voxel)
@@ -409,8 +406,6 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
         active = active[~(free & (sdf > trunc))]
     occ = np.zeros(n, bool)
     occ[cand[~carved]] = True
-    if seen_thickness:
-        occ &= ~_below_seen_bottom(grid, anchor_pts, up, plane_d, invert_se3(ref_to_cam[anchor])[:3, 3])
     tsdf = np.ones(n, np.float32)
     observed = np.zeros(n, bool)
     seen = weight > 0
