@@ -153,7 +153,9 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
                                                              plane_d, anchor_pts, config)
     if config.soft_template:
-        occ &= ~_below_seen_bottom(grid, anchor_pts, up, plane_d, invert_se3(ref_to_cam[anchor])[:3, 3])
+        idx = np.flatnonzero(occ)
+        occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel,
+                                   invert_se3(ref_to_cam[anchor])[:3, 3])]] = False
     if config.symmetric_completion:
         occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
@@ -360,13 +362,13 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
         admitted |= behind & _under_seen(pts[inside], anchor_pts, up, grid.voxel)
     held = np.zeros(len(r), bool)
     if not config.soft_template:
+        lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
         on_top = _resting_on_top(seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts,
-                                 up, config.resting_tol_voxels * grid.voxel)
+                                 up, lateral, config.resting_tol_voxels * grid.voxel)
         if len(on_top):
             below_top = pts[inside] @ up.astype(np.float32) <= top
             # ... straight back along the line of sight from our seen width, not the whole footprint of a
             # slab lying across us
-            lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
             u_seen, u = anchor_pts @ lateral, pts[inside] @ lateral
             held = (behind & below_top & (u >= u_seen.min()) & (u <= u_seen.max())
                     & _under_seen(pts[inside], on_top, up, grid.voxel))
@@ -477,11 +479,11 @@ def _across_view(seen: np.ndarray, up: np.ndarray, eye: np.ndarray) -> np.ndarra
 
 
 def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray, seen: np.ndarray,
-                    up: np.ndarray, tol: float) -> np.ndarray:
+                    up: np.ndarray, lateral: np.ndarray, tol: float) -> np.ndarray:
     """Seen points (fusion frame) of what rests on the object: empty when nothing does.
 
     Candidates are the pixels near the mask whose points lie within the object's width across the
-    view and no lower than its top. A connected region of them rests on the object when its lowest
+    view (along ``lateral``, :func:`_across_view`) and no lower than its top. A connected region of them rests on the object when its lowest
     point is within ``tol`` of the object's highest seen point (none lower) and its lowest edge
     touches the object's seen surface along at least a quarter of the object's width. Something
     standing behind the object shows its lowest point higher (the line of sight over the object's
@@ -491,7 +493,6 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     cv2 = require("cv2", "connected regions in the mesh stage", "opencv-python-headless")
     from scipy.spatial import cKDTree
 
-    lateral = _across_view(seen, up, invert_se3(ref_to_cam)[:3, 3])
     u_seen, top = seen @ lateral, float(np.max(seen @ up))
     size = int(np.sqrt(mask.sum()))  # a region further away than the object is wide is not on it
     near = (cv2.dilate(mask.astype(np.uint8), np.ones((2 * size + 1,) * 2, np.uint8)) > 0) & ~mask & (depth > 0)
@@ -506,6 +507,7 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     count, labels = cv2.connectedComponents(image, connectivity=8)
     touching = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     label_of = labels[rows[keep], cols[keep]]
+    pts, h = pts[keep], h[keep]
     seen_tree, width = cKDTree(seen), float(np.ptp(u_seen))
     on_top = []
     for k in range(1, count):
@@ -515,7 +517,7 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
         # resting: its lowest edge lies on our top, touching our seen surface, across a good share of our
         # width (what stands close behind meets the line of sight over our top edge in one spot, not along
         # it; measured on suite 4d seeds 1-5: spans 0-0.15 for neighbours, 0.28-0.92 for what rests on us)
-        p_region, h_region = pts[keep][region], h[keep][region]
+        p_region, h_region = pts[region], h[region]
         # its lowest edge is a row of pixels, a small share of the region: the 10th lowest point
         lowest = np.partition(h_region, 9)[9]
         if not top - 0.5 * tol <= lowest <= top + tol:
@@ -527,9 +529,10 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     return np.concatenate(on_top) if on_top else np.zeros((0, 3))
 
 
-def _below_seen_bottom(grid: _Grid, seen: np.ndarray, up: np.ndarray, plane_d: float | None,
+def _below_seen_bottom(points: np.ndarray, seen: np.ndarray, up: np.ndarray, plane_d: float | None, voxel: float,
                        eye: np.ndarray) -> np.ndarray:
-    """(N,) bool: voxels lower than the lowest seen point in their slice of sight or the two next to it.
+    """(N,) bool: ``points`` lower than the lowest seen point in their slice of sight (``voxel`` wide) or
+    the two next to it.
 
     A slice holds the points at one lateral position across the anchor camera's horizontal viewing
     direction; what the camera sees lowest in it (a slab's front bottom edge) is taken as the bottom of
@@ -541,20 +544,19 @@ def _below_seen_bottom(grid: _Grid, seen: np.ndarray, up: np.ndarray, plane_d: f
 
     lateral = _across_view(seen, up, eye)
     u_seen, h_seen = seen @ lateral, seen @ up
-    lo = u_seen.min() - grid.voxel
-    bins = np.floor((u_seen - lo) / grid.voxel).astype(np.int64)
+    lo = u_seen.min() - voxel
+    bins = np.floor((u_seen - lo) / voxel).astype(np.int64)
     floor = np.full(bins.max() + 2, np.inf)
     np.minimum.at(floor, bins, h_seen)
     floor = ndimage.minimum_filter1d(floor, 3)  # a neighbouring slice's lower edge is within a voxel
     free = ~np.isfinite(floor)
     if plane_d is not None:
-        free |= floor + plane_d < max(2 * grid.voxel, 0.3 * float(np.ptp(h_seen)))
+        free |= floor + plane_d < max(2 * voxel, 0.3 * float(np.ptp(h_seen)))
     floor[free] = -np.inf
-    centers = grid.centers(np.arange(int(np.prod(grid.shape))))
-    b = np.floor((centers @ lateral - lo) / grid.voxel).astype(np.int64)
+    b = np.floor((points @ lateral - lo) / voxel).astype(np.int64)
     inside = (b >= 0) & (b < len(floor))
-    below = np.zeros(len(centers), bool)
-    below[inside] = centers[inside] @ up < floor[b[inside]]
+    below = np.zeros(len(points), bool)
+    below[inside] = points[inside] @ up < floor[b[inside]]
     return below
 
 

@@ -72,6 +72,18 @@ def _colours(old: Instance, new_world: np.ndarray) -> np.ndarray | None:
     return old.mesh.vertex_colors[idx]
 
 
+def _shared(a: Instance, b: Instance, wa: np.ndarray, wb: np.ndarray, config: OverlapConfig):
+    """(manifold a, manifold b, shared manifold, shared volume m^3) of two instances with world vertices
+    ``wa`` / ``wb``, or None when they share less than ``config.min_shared`` of the smaller one."""
+    if (wa.max(0) < wb.min(0)).any() or (wb.max(0) < wa.min(0)).any():
+        return None  # boxes apart: nothing shared
+    ma, mb, shared = intersection(wa, a.mesh.faces, wb, b.mesh.faces, "overlap removal")
+    volume = shared.volume()
+    if volume <= config.min_shared * min(ma.volume(), mb.volume()):
+        return None
+    return ma, mb, shared, volume
+
+
 def _instance_from(inst: Instance, manifold) -> Instance | None:
     """``inst`` with the (world frame, frame 0) largest part of ``manifold`` as its mesh, or None when unusable."""
     parts = manifold.decompose()
@@ -174,12 +186,10 @@ def resolve_overlaps(
     for ai, i in enumerate(solid):
         for j in solid[ai + 1 :]:
             wi, wj = _world(out[i]), _world(out[j])
-            if (wi.max(0) < wj.min(0)).any() or (wj.max(0) < wi.min(0)).any():
-                continue  # boxes apart: nothing shared
-            mi, mj, shared = intersection(wi, out[i].mesh.faces, wj, out[j].mesh.faces, "overlap removal")
-            volume = shared.volume()
-            if volume <= config.min_shared * min(mi.volume(), mj.volume()):
+            found = _shared(out[i], out[j], wi, wj, config)
+            if found is None:
                 continue
+            mi, mj, shared, volume = found
             label_i, label_j = out[i].label, out[j].label
             points = np.asarray(shared.to_mesh().vert_properties, np.float64)[:, :3]
             if _stacked(wi, wj, points, up, config):
@@ -200,13 +210,10 @@ def resolve_overlaps(
             notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side)")
     for d in (k for k, inst in enumerate(out) if inst.motion == Motion.DEFORMABLE):
         for i in solid:
-            wi, wd = _world(out[i]), _world(out[d])
-            if (wi.max(0) < wd.min(0)).any() or (wd.max(0) < wi.min(0)).any():
+            found = _shared(out[i], out[d], _world(out[i]), _world(out[d]), config)
+            if found is None:
                 continue
-            mi, md, shared = intersection(wi, out[i].mesh.faces, wd, out[d].mesh.faces, "overlap removal")
-            volume = shared.volume()
-            if volume <= config.min_shared * min(mi.volume(), md.volume()):
-                continue
+            mi, md, _, volume = found
             cut = _instance_from(out[i], mi - md)
             if cut is None:
                 notes.append(f"{out[i].label} and {out[d].label} share {volume * 1e6:.0f} cm^3; the cut failed, left as is")
