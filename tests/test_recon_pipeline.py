@@ -107,6 +107,48 @@ def test_cache_makes_the_second_run_free(rigid_video):
     assert all(i.motion == Motion.STATIC for i in other.instances)
 
 
+def test_icp_repeats_bit_for_bit_single_threaded():
+    # Open3D's TBB reductions sum in the order threads finish: the same ICP gave another pose run to
+    # run (a sphere, whose spin is free, shows it at once), and a video's tracking grew that into cm
+    import open3d as o3d
+
+    from ovow.recon.geometry import open3d_single_threaded
+
+    sphere = trimesh.creation.icosphere(4, 0.05)
+    rng = np.random.default_rng(0)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sphere.sample(20000, seed=1) + rng.normal(0, 1e-3, (20000, 3))))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sphere.sample(20000, seed=2)))
+    tgt.estimate_normals()
+    reg = o3d.pipelines.registration
+    start = make_pose(t=[0.005, 0.003, 0.0])
+
+    def icp():
+        return reg.registration_icp(src, tgt, 0.01, start, reg.TransformationEstimationPointToPlane(),
+                                    reg.ICPConvergenceCriteria(1e-9, 1e-9, 50)).transformation
+
+    before = o3d.utility.get_max_threads()
+    with open3d_single_threaded():
+        first = icp()
+        with open3d_single_threaded():  # nested or overlapping (reconstructions in threads): still one thread
+            pass
+        assert o3d.utility.get_max_threads() == 1
+        assert all(np.array_equal(first, icp()) for _ in range(3))
+    assert o3d.utility.get_max_threads() == before
+
+
+def test_reconstruction_stages_run_open3d_single_threaded(rigid_video, monkeypatch):
+    import open3d as o3d
+
+    import ovow.recon.track as track
+
+    seen = []
+    real = track.track_instance
+    monkeypatch.setattr(track, "track_instance", lambda *a, **k: seen.append(o3d.utility.get_max_threads()) or real(*a, **k))
+    before = o3d.utility.get_max_threads()
+    reconstruct(rigid_video[0], ReconConfig(cache=False))
+    assert seen == [1, 1] and o3d.utility.get_max_threads() == before
+
+
 def test_no_objects_is_an_empty_scene_said_clearly():
     seq, _, _ = _film(2, objects=False)
     bare = ArraySequence(np.array([f.color for f in seq]), np.array([f.depth for f in seq]), K=K)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ovow.errors import InputError
-from ovow.recon.geometry import backproject
+from ovow.recon.geometry import backproject, open3d_seeded
 from ovow.scene import Camera, Ground, Instance, Mesh, Motion, Scene, make_pose
 
 Method = Callable[..., Scene]
@@ -105,13 +105,11 @@ class HullConfig:
 
 def _ground_plane(points: np.ndarray, distance: float) -> tuple[np.ndarray, float]:
     """Plane ``n . x + d = 0`` (camera frame) through the background points, oriented towards the camera."""
-    import open3d as o3d
-
     if len(points) < 3:
         raise InputError("hull-baseline: frame 0 has no background depth to fit the ground plane to")
-    o3d.utility.random.seed(0)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    (a, b, c, d), _ = cloud.segment_plane(distance_threshold=distance, ransac_n=3, num_iterations=1000)
+    with open3d_seeded(0, "the hull baseline") as o3d:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        (a, b, c, d), _ = cloud.segment_plane(distance_threshold=distance, ransac_n=3, num_iterations=1000)
     n = np.array([a, b, c])
     norm = np.linalg.norm(n)
     n, d = n / norm, d / norm

@@ -6,8 +6,9 @@ import dataclasses
 
 import numpy as np
 
-from ovow.errors import AssemblyError, require
+from ovow.errors import AssemblyError
 from ovow.physics.config import AssemblyConfig
+from ovow.recon.geometry import open3d_seeded
 from ovow.scene import Camera, Ground, Scene, invert_se3
 
 
@@ -26,26 +27,25 @@ def plane_candidates(
     -------
     list of ``{"normal": (3,), "offset": float, "inliers": int}`` with unit normals, in RANSAC order.
     """
-    o3d = require("open3d", "ground plane estimation")
-    o3d.utility.random.seed(int(seed))
     remaining = np.asarray(points, np.float64)
     if max_points is not None and len(remaining) > max_points:
         remaining = remaining[np.random.default_rng(seed).choice(len(remaining), max_points, replace=False)]
     planes = []
-    for _ in range(n_plane):
-        if len(remaining) < 3:
-            break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        # 0.9999 confidence lets RANSAC stop early once a plane is found (Open3D's default never does)
-        model, inliers = pcd.segment_plane(float(threshold), 3, int(iterations), 0.9999)
-        model = np.asarray(model, np.float64).ravel()
-        norm = np.linalg.norm(model[:3])
-        if len(inliers) < 3 or norm < 1e-12:
-            break
-        planes.append({"normal": model[:3] / norm, "offset": float(model[3] / norm), "inliers": len(inliers)})
-        keep = np.ones(len(remaining), bool)
-        keep[np.asarray(inliers)] = False
-        remaining = remaining[keep]
+    with open3d_seeded(seed, "ground plane estimation") as o3d:
+        for _ in range(n_plane):
+            if len(remaining) < 3:
+                break
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+            # 0.9999 confidence lets RANSAC stop early once a plane is found (Open3D's default never does)
+            model, inliers = pcd.segment_plane(float(threshold), 3, int(iterations), 0.9999)
+            model = np.asarray(model, np.float64).ravel()
+            norm = np.linalg.norm(model[:3])
+            if len(inliers) < 3 or norm < 1e-12:
+                break
+            planes.append({"normal": model[:3] / norm, "offset": float(model[3] / norm), "inliers": len(inliers)})
+            keep = np.ones(len(remaining), bool)
+            keep[np.asarray(inliers)] = False
+            remaining = remaining[keep]
     return planes
 
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
 from ovow.recon.completion import complete
-from ovow.recon.geometry import backproject, project, transform
+from ovow.recon.geometry import backproject, open3d_seeded, project, transform
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
 log = logging.getLogger("ovow.recon")
@@ -231,10 +231,10 @@ def _local_support(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_to_wo
     if len(pts) < 50:
         return None
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    o3d.utility.random.seed(0)
     extent = float(np.max(np.ptp(obj, axis=0)))
     tol = max(0.002, 0.02 * extent)
-    plane, inliers = cloud.segment_plane(tol, 3, 200)
+    with open3d_seeded(0):
+        plane, inliers = cloud.segment_plane(tol, 3, 200)
     n, d = np.asarray(plane[:3], np.float64), float(plane[3])
     if n @ [0.0, -1.0, 0.0] < 0:  # point the normal up (towards image -Y)
         n, d = -n, -d

@@ -39,6 +39,7 @@ from ovow.progress import progress, stage
 from ovow.recon.backends import default_backends, get_backend
 from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stage_key
 from ovow.recon.camera import CameraConfig, CameraResult
+from ovow.recon.geometry import open3d_single_threaded
 from ovow.recon.mesh import MeshConfig
 from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
 from ovow.recon.overlap import resolve_overlaps
@@ -382,6 +383,7 @@ def reconstruct(source, config: ReconConfig | None = None, *, intrinsics=None, d
     return scene.with_meta(recon=recon)
 
 
+@open3d_single_threaded()
 def _assemble(scene: Scene, cloud: np.ndarray, timings: dict) -> Scene:
     """Stage 4 (physics-grounded assembly) when there is something to place."""
     if not scene.instances:
@@ -396,6 +398,7 @@ def _assemble(scene: Scene, cloud: np.ndarray, timings: dict) -> Scene:
     return out
 
 
+@open3d_single_threaded()  # the same input gives the same scene, bit for bit
 def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str], warnings: list[str],
                 timings: dict) -> tuple[Scene, np.ndarray]:
     """Stages 1-3 and lighting; returns the scene (world = camera 0) and background points for assembly."""

@@ -40,6 +40,7 @@ from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
 from ovow.recon.components import colour_of, frame_components, grid_points, lab_colour, to_world
+from ovow.recon.geometry import open3d_seeded
 from ovow.scene import Camera, Ground
 
 #: points per frame a track keeps for fragment merging
@@ -180,25 +181,25 @@ def _fit_planes(points: np.ndarray, centre: np.ndarray, cfg: SegmentConfig) -> l
     o3d = require("open3d", "support plane detection")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     down = np.asarray(pcd.voxel_down_sample(cfg.plane_voxel).points)
-    o3d.utility.random.seed(cfg.seed)
-    planes = []
-    remaining = down
-    for _ in range(cfg.max_planes):
-        if len(remaining) < max(50, cfg.min_plane_share * len(down)):
-            break
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        model, idx = cloud.segment_plane(cfg.plane_ransac_threshold, 3, cfg.plane_iterations)
-        if len(idx) < cfg.min_plane_share * len(down):
-            break
-        n = np.asarray(model[:3], np.float64)
-        d = float(model[3]) / np.linalg.norm(n)
-        n /= np.linalg.norm(n)
-        if n @ centre + d < 0:  # orient towards the camera: the side objects are seen from
-            n, d = -n, -d
-        keep = np.ones(len(remaining), bool)
-        keep[idx] = False
-        remaining = remaining[keep]
-        planes.append((n, d))
+    with open3d_seeded(cfg.seed):
+        planes = []
+        remaining = down
+        for _ in range(cfg.max_planes):
+            if len(remaining) < max(50, cfg.min_plane_share * len(down)):
+                break
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+            model, idx = cloud.segment_plane(cfg.plane_ransac_threshold, 3, cfg.plane_iterations)
+            if len(idx) < cfg.min_plane_share * len(down):
+                break
+            n = np.asarray(model[:3], np.float64)
+            d = float(model[3]) / np.linalg.norm(n)
+            n /= np.linalg.norm(n)
+            if n @ centre + d < 0:  # orient towards the camera: the side objects are seen from
+                n, d = -n, -d
+            keep = np.ones(len(remaining), bool)
+            keep[idx] = False
+            remaining = remaining[keep]
+            planes.append((n, d))
     return planes
 
 
