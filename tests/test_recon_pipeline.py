@@ -112,7 +112,7 @@ def test_icp_repeats_bit_for_bit_single_threaded():
     # run (a sphere, whose spin is free, shows it at once), and a video's tracking grew that into cm
     import open3d as o3d
 
-    from ovow.recon.geometry import open3d_single_threaded
+    from ovow.recon.threads import open3d_single_threaded
 
     sphere = trimesh.creation.icosphere(4, 0.05)
     rng = np.random.default_rng(0)

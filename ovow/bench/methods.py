@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from ovow.errors import InputError
-from ovow.recon.geometry import backproject, open3d_seeded
+from ovow.recon.geometry import backproject
+from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Instance, Mesh, Motion, Scene, make_pose
 
 Method = Callable[..., Scene]

@@ -8,7 +8,7 @@ import numpy as np
 
 from ovow.errors import AssemblyError
 from ovow.physics.config import AssemblyConfig
-from ovow.recon.geometry import open3d_seeded
+from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Scene, invert_se3
 
 

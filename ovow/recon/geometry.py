@@ -7,9 +7,7 @@ integer coordinates, depth along the optical axis in metres, ``0`` where there i
 
 from __future__ import annotations
 
-import threading
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -101,53 +99,6 @@ def sample_surface(mesh: Mesh, n: int, *, seed: int = 0) -> tuple[np.ndarray, np
     if len(points) < n // 2:  # even sampling rejects too many on tiny meshes: top up uniformly
         points, faces = trimesh.sample.sample_surface(tm, n, seed=seed)
     return np.asarray(points), np.asarray(tm.face_normals[faces])
-
-
-_OPEN3D_RANDOM = threading.Lock()
-
-
-@contextmanager
-def open3d_seeded(seed: int, feature: str = "seeded RANSAC") -> Iterator:
-    """Open3D with its random generator seeded, held by this thread alone until the block ends.
-
-    Open3D keeps one generator per process: two threads drawing from it (objects meshed in
-    parallel, ``ReconConfig.workers``) interleave their draws, and a seeded RANSAC plane then
-    depends on timing. Yields the ``open3d`` module; ``feature`` names what needs it, for the
-    error raised when it is not installed.
-    """
-    o3d = require("open3d", feature)
-    with _OPEN3D_RANDOM:
-        o3d.utility.random.seed(int(seed))
-        yield o3d
-
-
-_SINGLE = threading.Lock()
-_single_users = [0, 0]  # blocks now inside open3d_single_threaded, and Open3D's thread limit before the first
-
-
-@contextmanager
-def open3d_single_threaded() -> Iterator:
-    """Open3D's calls run on their calling thread alone until the block ends (blocks may nest or overlap).
-
-    Open3D parallelises with TBB, whose reductions (the normal equations of ICP) add partial sums
-    in the order threads finish: the same input gives a different pose in the last bits, and a
-    barely observable motion (a bar mostly hidden under a slab) grows that into centimetres over
-    a video. With one thread per call a reconstruction is the same run to run; the cores are
-    still used, by objects meshed and tracked in parallel (``ReconConfig.workers``).
-    """
-    o3d = require("open3d", "reconstruction")
-    with _SINGLE:
-        if _single_users[0] == 0:
-            _single_users[1] = o3d.utility.get_max_threads()
-            o3d.utility.set_max_threads(1)
-        _single_users[0] += 1
-    try:
-        yield
-    finally:
-        with _SINGLE:
-            _single_users[0] -= 1
-            if _single_users[0] == 0:
-                o3d.utility.set_max_threads(_single_users[1])
 
 
 def raycasting_scene(triangles: Iterable[tuple[np.ndarray, np.ndarray]], feature: str = "ray-cast rendering"):

@@ -45,7 +45,8 @@ import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
 from ovow.recon.completion import complete
-from ovow.recon.geometry import backproject, open3d_seeded, project, transform
+from ovow.recon.geometry import backproject, project, transform
+from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
 log = logging.getLogger("ovow.recon")

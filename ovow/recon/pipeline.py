@@ -39,11 +39,11 @@ from ovow.progress import progress, stage
 from ovow.recon.backends import default_backends, get_backend
 from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stage_key
 from ovow.recon.camera import CameraConfig, CameraResult
-from ovow.recon.geometry import open3d_single_threaded
 from ovow.recon.mesh import MeshConfig
 from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
 from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
+from ovow.recon.threads import open3d_single_threaded
 from ovow.recon.track import TrackConfig, lock_static
 from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3, thaw
 

@@ -40,7 +40,7 @@ from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
 from ovow.recon.components import colour_of, frame_components, grid_points, lab_colour, to_world
-from ovow.recon.geometry import open3d_seeded
+from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground
 
 #: points per frame a track keeps for fragment merging
