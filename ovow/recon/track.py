@@ -30,9 +30,9 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   model, refined by ICP; among the candidates within ``pick_margin`` of the best fitness the one
   closest to the prediction is kept (a symmetric object fits several poses), and the frame is
   listed in ``TrackResult.reregistered``. Sampling and RANSAC are seeded and single-threaded,
-  but Open3D's ray casting (a multithreaded Embree build) is not bit-identical run to run:
-  where neither geometry nor texture decides a motion (a mug spun with its handle out of
-  view) those differences can grow into a different track.
+  and the pipeline runs Open3D one thread per call (:mod:`ovow.recon.threads`), so a track is
+  the same run to run even where neither geometry nor texture decides a motion (a mug spun
+  with its handle out of view).
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
