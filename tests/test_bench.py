@@ -128,6 +128,22 @@ def test_verify_adds_stability_and_survives_a_mujoco_failure(sequences, tmp_path
     result = run_bench(BenchConfig(method="gt-noise", data=sequences, out=tmp_path, n_scenes=1, verify=True))
     record = result.records[0]
     assert record["status"] == "ok" and record["metrics"]["stable"] in (0.0, 100.0)
+    assert isinstance(record["verify_failed"], list)
+    assert (record["verify_failed"] == []) == (record["metrics"]["stable"] == 100.0 and record["metrics"]["valid"] == 100.0)
+
+    first = []
+
+    def one_tips(scene, **kwargs):  # the record names the object that failed, not only the scene
+        from types import SimpleNamespace
+
+        first.append(scene.instances[0].label)
+        objects = [SimpleNamespace(label=i.label, stable=k > 0, valid=True) for k, i in enumerate(scene.instances)]
+        return SimpleNamespace(stable=False, valid=True, objects=objects)
+
+    monkeypatch.setattr(ovow, "verify", one_tips)
+    result = run_bench(BenchConfig(method="gt-noise", data=sequences, out=tmp_path / "a", n_scenes=1, verify=True))
+    record = result.records[0]
+    assert record["metrics"]["stable"] == 0.0 and record["verify_failed"] == first
 
     def broken(scene, **kwargs):
         raise SimulationError("MuJoCo rejected the model")

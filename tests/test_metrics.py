@@ -96,6 +96,21 @@ def test_shift_of_5cm():
     assert m["chamfer_l2"] > 1.0  # cm^2: most points are 1-5 cm from the other surface
 
 
+def test_per_object_rows_are_what_the_means_are_made_of():
+    gt = box_scene(2)
+    moved = shifted(gt, [0.05, 0.0, 0.0])
+    moved = moved.with_instances(moved.instances[:1])  # one box lost
+    rows = []
+    m = evaluate(gt, moved, objects=rows)
+    assert [r["label"] for r in rows] == [i.label for i in gt.instances]
+    found, lost = rows
+    assert found["match"] == moved.instances[0].label and lost["match"] is None and "iou" not in lost
+    assert found["iou"] == pytest.approx(1 / 3, abs=0.01) and m["object_iou"] == pytest.approx(found["iou"] / 2)
+    assert found["chamfer_l2"] == pytest.approx(m["chamfer_l2"])  # the only matched pair
+    assert found["fscore_1cm"] == pytest.approx(2 * m["fscore_1cm"])
+    assert found["motion"] == "rigid" and found["trans_err_cm"] == pytest.approx(m["trans_err_cm"])
+
+
 def test_scale_of_1_3():
     gt = box_scene(3)
     m = evaluate(gt, scaled(gt, 1.3))

@@ -254,7 +254,9 @@ def match(iou: np.ndarray, dist: np.ndarray, match_radius: float) -> list[tuple[
 # --------------------------------------------------------------------------- evaluate
 
 
-def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, video=None) -> dict[str, float]:
+def evaluate(
+    gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, video=None, objects: list | None = None
+) -> dict[str, float]:
     """Every metric of :data:`METRICS` for ``pred`` scored against ``gt`` (definitions: module docstring).
 
     Parameters
@@ -264,6 +266,10 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
     video : the input sequence (an :class:`ovow.io.sequence.Sequence`, or anything whose
         ``video[t]`` has ``.color`` (H, W, 3) uint8 and ``.mask`` (H, W) int or None), the
         target of the photometric loss; None renders the ground truth as target
+    objects : a list to fill with one dict per ground-truth object (its label, the matched
+        prediction or None, their IoU, Chamfer-L2 in cm^2, F-score at 1 cm, motion classes and,
+        for rigid objects, rotation and translation errors): which objects make a scene's
+        means, which the means alone cannot say
 
     Returns
     -------
@@ -308,6 +314,7 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
     # surface accuracy of matched pairs; unmatched objects have F-score 0
     thresholds = tuple(FSCORE_THRESHOLDS.values())
     chamfers, fscores = [], np.zeros(len(thresholds))
+    rows = {i: {"label": g.inst.label, "motion": g.inst.motion.value, "match": None} for i, g in enumerate(gts)}
     for i, j in pairs:
         per_frame = _per_frame(
             frames,
@@ -316,18 +323,25 @@ def evaluate(gt: Scene, pred: Scene, *, config: MetricsConfig | None = None, vid
         )
         chamfers.append(np.mean([c for c, _ in per_frame]))
         fscores += np.mean([f for _, f in per_frame], axis=0)
+        rows[i].update(match=preds[j].inst.label, pred_motion=preds[j].inst.motion.value, iou=float(iou[i, j]),
+                       chamfer_l2=float(chamfers[-1] * CM2), fscore_1cm=float(np.mean([f[0] for _, f in per_frame])))
     if chamfers:
         out["chamfer_l2"] = float(np.mean(chamfers) * CM2)
     out.update({key: float(value) for key, value in zip(FSCORE_THRESHOLDS, fscores / n_max)})
 
-    out.update(_pose_errors(gt, gts, preds, pairs, config))
+    out.update(_pose_errors(gt, gts, preds, pairs, config, rows))
+    if objects is not None:
+        objects.extend(rows[i] for i in range(n_gt))
     out.update(_deformable_errors(gts, preds, pairs, config))
     out["pl"] = _photometric(gt_c, pred, frames, video, config)
     return out
 
 
-def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig) -> dict[str, float]:
-    """Rotation (deg, since frame 0) and centroid translation (cm) errors of rigid ground-truth objects."""
+def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig, rows: dict) -> dict[str, float]:
+    """Rotation (deg, since frame 0) and centroid translation (cm) errors of rigid ground-truth objects.
+
+    Each object's errors also go into its row of ``rows`` (ground-truth index -> dict).
+    """
     rigid = [(i, j) for i, j in pairs if gts[i].inst.motion == Motion.RIGID]
     if not rigid:
         return {}
@@ -340,7 +354,9 @@ def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig) -> dict[st
             Rg = g.inst.poses[:, :3, :3] @ g.inst.poses[0, :3, :3].T
             Rp = p.inst.poses[:, :3, :3] @ p.inst.poses[0, :3, :3].T
             rot.append(np.median(rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2))))
+            rows[i]["rot_err_deg"] = float(rot[-1])
         trans.append(np.median([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)]))
+        rows[i]["trans_err_cm"] = float(trans[-1] * 100.0)
     return {
         "rot_err_deg": float(np.mean(rot)) if rot else float("nan"),
         "trans_err_cm": float(np.mean(trans) * 100.0),

@@ -218,13 +218,18 @@ class _PeakMemory:
         return False
 
 
-def _verify(scene: Scene) -> tuple[bool, bool | None]:
-    """(stable, valid) from ``ovow.verify``'s report (valid None when the report has no such field)."""
+def _verify(scene: Scene) -> tuple[bool, bool | None, list[str]]:
+    """(stable, valid, labels of the objects that moved or started out of contact) from ``ovow.verify``.
+
+    valid is None when the report has no such field. The labels say which object failed, which a
+    scene's two booleans cannot.
+    """
     import ovow
 
     report = ovow.verify(scene)
     valid = getattr(report, "valid", None)
-    return bool(report.stable), None if valid is None else bool(valid)
+    failed = [o.label for o in getattr(report, "objects", ()) if not (o.stable and o.valid)]
+    return bool(report.stable), None if valid is None else bool(valid), failed
 
 
 def score_scene(job: SceneJob, config: BenchConfig) -> dict:
@@ -246,7 +251,8 @@ def score_scene(job: SceneJob, config: BenchConfig) -> dict:
         elapsed = time.perf_counter() - start
         stage = "metrics"
         start = time.perf_counter()
-        metrics = evaluate(gt, pred, config=config.metrics, video=_open_video(path))
+        record["objects"] = []  # per ground-truth object: which ones make the scene's means
+        metrics = evaluate(gt, pred, config=config.metrics, video=_open_video(path), objects=record["objects"])
         # valid: at least one object, simulation-ready meshes (Scene.validate), and in
         # contact when verified in MuJoCo
         valid = bool(pred.instances) and not pred.validate()
@@ -257,7 +263,7 @@ def score_scene(job: SceneJob, config: BenchConfig) -> dict:
             stable, in_contact = False, False
             if pred.instances:
                 try:
-                    stable, in_contact = _verify(pred)
+                    stable, in_contact, record["verify_failed"] = _verify(pred)
                 except OvowError as exc:
                     record["verify_error"] = f"{type(exc).__name__}: {exc}"
             metrics["stable"] = 100.0 * stable
