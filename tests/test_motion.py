@@ -68,6 +68,20 @@ def test_still_frames_use_the_tight_thresholds_only():
     assert not shape_changes(distance, blip, 0, extent, still=still)
 
 
+def test_a_slab_bent_at_one_end_is_deformable_on_still_views():
+    # measured on deformable suite seed 1: a 27 cm slab on a block, one end lifted; the tracked pose tilts
+    # to follow the bend, so the rigid fit degrades by only 1.8-2.1 mm, on half of the frames
+    T, extent, anchor = 108, 0.27, 80
+    free, still = np.zeros(T), np.ones(T, bool)
+    bent = np.full(T, 0.0015)
+    bent[:28], bent[82:] = 0.0033, 0.0034
+    assert shape_changes(bent, free, anchor, extent, still=still)
+    # rigid and static objects stay within 1 mm of their best frame on still views (0.6 mm in the suites)
+    rigid = np.full(T, 0.0015)
+    rigid[:28], rigid[82:] = 0.0025, 0.0025
+    assert not shape_changes(rigid, free, anchor, extent, still=still)
+
+
 def test_anchor_frame_fitting_its_own_mesh_best_is_not_a_rise():
     # the anchor fits the mesh it was built from; every other frame sits a constant bit worse
     T = 20

@@ -69,10 +69,12 @@ class MotionConfig:
     #: a compressed sponge reaches ~0.17, a squashed ball ~0.1
     tau_free_space_still: float = 0.05
     #: m, and as a fraction of the size (the larger counts): rise of the rigid-fit residual on
-    #: still-view frames that means deformation. Rigid and static objects stay within ~1 mm there at
-    #: any size (suite scenes 3-5 and deformable 0-4, 15-44 cm); a squashed ball reaches ~7 mm, a slab
-    #: bent at one end only ~3.3 mm (its tracked pose tilts to follow the bend), so the size term is small
-    tau_shape_still: float = 0.002
+    #: still-view frames that means deformation, on enough of them (``shape_share``). Rigid and static
+    #: objects stay within 0.6 mm there at any size (suite 4d seeds 0-11 and deformable 0-9 with the
+    #: given masks, 9-43 cm), 1.0 mm for a 7 cm bar mostly hidden under a slab; squashed balls reach
+    #: 3.2-4.2 mm, slabs bent at one end only 1.9-3.6 mm (the tracked pose tilts to follow the bend),
+    #: so the size term is small
+    tau_shape_still: float = 0.0015
     tau_shape_still_rel: float = 0.005
     #: cosine: only mesh surface whose normal faced the anchor camera by more than this was seen when the mesh
     #: was built (the rest is completion); observed points nearest to other surface, and free space behind
@@ -354,8 +356,12 @@ def _faces_eye(normals: np.ndarray, points: np.ndarray, eye: np.ndarray, min_cos
     return np.einsum("ij,ij->i", normals, to_eye) > min_cos
 
 
-def _rise(distance: np.ndarray, free_space: np.ndarray, anchor: int) -> tuple[np.ndarray, np.ndarray]:
-    """(T,) rises of both statistics above their reference frame (NaN where not measured); see :func:`shape_changes`."""
+def _rise(distance: np.ndarray, free_space: np.ndarray, anchor: int,
+          among: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) rises of both statistics above their reference frame (NaN where not measured); see :func:`shape_changes`.
+
+    among : (T,) bool, the frames the reference is taken from (when one besides the anchor is measured)
+    """
 
     def rise(x: np.ndarray) -> np.ndarray:
         # the anchor frame fits its own mesh best; the tracked poses of the other frames may sit a
@@ -363,6 +369,8 @@ def _rise(distance: np.ndarray, free_space: np.ndarray, anchor: int) -> tuple[np
         seen = np.isfinite(x)
         others = seen.copy()
         others[anchor] = False
+        if among is not None and (others & among).any():
+            others &= among
         ref = others if others.any() else seen
         return x - np.min(x[ref]) if ref.any() else np.full(len(x), np.nan)
 
@@ -374,7 +382,8 @@ def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, ext
     """True when the rigid fit (:func:`rigid_fit_residual`) degrades from the anchor's on a lasting share of frames.
 
     The residual of the best-fitting frame other than the anchor (which fits the mesh built
-    from it best of all) is the mesh's own error; the rise above it is the evidence.
+    from it best of all) is the mesh's own error; the rise above it is the evidence (on
+    ``still`` frames, above the best still frame).
     A rigid object's single-view mesh also degrades when sides the anchor did not see come
     into view (it moves, or the camera orbits), which the loose thresholds allow for; on
     ``still`` frames ((T,) bool: the object not turned since the anchor and seen from the
@@ -391,6 +400,10 @@ def shape_changes(distance: np.ndarray, free_space: np.ndarray, anchor: int, ext
     d_rise, f_rise = (np.nan_to_num(x[seen], nan=0.0) for x in _rise(distance, free_space, anchor))
     over = (d_rise > tau) | (f_rise > config.tau_free_space)
     if still is not None:
+        # measured against the best still frame: a frame that shows none of the surface the anchor saw
+        # (an orbiting camera behind the object) fits "perfectly" and says nothing of the anchor's view
+        still = np.asarray(still, bool)
+        d_still, f_still = (np.nan_to_num(x[seen], nan=0.0) for x in _rise(distance, free_space, anchor, among=still))
         tau_still = config.tau_shape_for(extent, still=True)
-        over |= np.asarray(still, bool)[seen] & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))
+        over |= still[seen] & ((d_still > tau_still) | (f_still > config.tau_free_space_still))
     return int(over.sum()) >= max(config.shape_min_frames, config.shape_share * seen.sum())
