@@ -98,3 +98,41 @@ def test_a_solid_object_gives_way_to_a_deformable():
     assert inside.tolist() == [True, False, True]
     assert out[0].mesh.volume == pytest.approx(block.mesh.volume - 0.05 * 0.06 * 0.005, rel=1e-5)
     assert out[0].mesh.watertight
+
+
+def _sponge(centre, size=(0.1, 0.1, 0.1)):
+    m = trimesh.creation.box(size)
+    return Instance("sponge_1", "deformable", Mesh(m.vertices, m.faces), make_pose(t=centre)[None].repeat(3, 0),
+                    vertices=np.repeat(np.asarray(m.vertices)[None], 3, 0))
+
+
+def test_a_thin_layer_shared_with_a_deformable_is_cut_too():
+    # a pusher 0.5 mm inside a sponge's side shares 0.7 % of itself: too little to touch two solids,
+    # but a flex started there springs out and pushes the pusher over
+    pusher = _box("pusher_0", (0.06, 0.1, 0.12), (0.0795, 0, 0.06))
+    sponge = _sponge((0, 0, 0.05))
+    untouched, _ = resolve_overlaps([pusher, _box("box_2", (0.1, 0.1, 0.1), (0, 0, 0.05))], Ground())
+    assert untouched[0] is pusher  # solids sharing 0.7 % are left alone
+    out, notes = resolve_overlaps([pusher, sponge], Ground())
+    assert out[1] is sponge and len(notes) == 1 and "pusher_0 cut by sponge_1 (5.00 cm^3" in notes[0]
+    assert out[0].mesh.volume == pytest.approx(pusher.mesh.volume - 0.0005 * 0.1 * 0.1, rel=1e-5)
+    w = out[0].world_vertices(0)
+    assert w[w[:, 2] < 0.1 - 1e-9, 0].min() == pytest.approx(0.05)  # beside the sponge it ends on its side
+
+
+def test_assembly_leaves_no_solid_inside_a_deformable():
+    """Placing moves solids (levelled, lifted, dropped); whatever then lies in a soft object is cut by it."""
+    from ovow.physics.assemble import assemble
+    from ovow.scene import Camera, Scene
+    from ovow.synth.toy import look_at
+
+    block = _box("block_0", (0.04, 0.1, 0.2), (0.0695, 0, 0.1))  # 0.5 mm into the sponge's side
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    camera = Camera.static(K, 3, 320, 240, world_to_camera=look_at([0.0, -0.6, 0.4], [0.0, 0, 0.05]))
+    placed = assemble(Scene((block, _sponge((0, 0, 0.05))), camera, Ground()), ground="scene")
+    cuts = placed.meta["assembly"]["deformable_cuts"]
+    assert len(cuts) == 1 and "block_0 cut by sponge_1" in cuts[0]
+    b, s = placed.instances
+    w = b.world_vertices(0)
+    assert w[w[:, 2] < 0.1 - 1e-9, 0].min() == pytest.approx(s.world_vertices(0)[:, 0].max(), abs=1e-7)
+    assert b.mesh.watertight and b.mesh.volume == pytest.approx(block.mesh.volume - 0.0005 * 0.1 * 0.1, rel=1e-5)

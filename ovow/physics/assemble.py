@@ -85,12 +85,20 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     feet = {}
     if config.foot_max > 0:
         shifted, feet = add_feet(shifted, on_ground, config.eps * diagonal, config.foot_tilt_deg, config.foot_max)
+    cuts = []
+    if any(inst.motion == Motion.DEFORMABLE for inst in shifted.instances):
+        from ovow.recon.overlap import cut_by_deformables
+
+        # placing moved the solids (levelled, lifted, dropped): a flex must not start inside one
+        instances, cuts = cut_by_deformables(list(shifted.instances))
+        shifted = shifted.with_instances(instances)
     meta = thaw(scene.meta)
     meta["assembly"] = {
         "objects": records,
         "ground": ground_info,
         "levelled_deg": levelled,
         "feet_m": feet,
+        "deformable_cuts": cuts,
         "diagonal_m": diagonal,
         "tolerances_m": {k: getattr(config, k) * diagonal for k in ("eps", "delta_max", "tau_contact")},
         "config": dataclasses.asdict(config),

@@ -25,9 +25,10 @@ the first frame, where the exported model starts (a mover's completion that runs
 neighbour there runs into it at every frame it passes).
 
 A **deformable** keeps its one topology for every frame, so where it shares volume with a
-static or rigid object at the first frame, the solid one gives way: it becomes
+static or rigid object at the first frame, however little, the solid one gives way: it becomes
 ``it - deformable`` (a block whose hidden top was completed up to the slab lying on it ends on
-the slab's underside; the flex would otherwise start 5-8 mm inside it and be thrown off).
+the slab's underside; the flex would otherwise start 5-8 mm inside it and be thrown off). This
+cut runs again after assembly (:func:`cut_by_deformables`), which moves the solids.
 """
 
 from __future__ import annotations
@@ -48,6 +49,10 @@ class OverlapConfig:
 
     #: shared volume (fraction of the smaller object) below which two objects are left alone
     min_shared: float = 0.01
+    #: the same for a solid and a deformable: none. A flex started 2 mm inside its neighbours over a
+    #: face (0.1-1 cm^3, a fraction of a percent) pushes them as it springs out: a pusher beside a
+    #: sponge rocked 6-9 deg in verify, 3.4 deg once cut
+    deformable_min_shared: float = 0.0
     #: an object whose bottom is this far (m) above the other's was filled down to an object below it
     raised: float = 0.01
     #: ``I`` thinnest within this angle (deg) of the gravity axis ...
@@ -72,14 +77,14 @@ def _colours(old: Instance, new_world: np.ndarray) -> np.ndarray | None:
     return old.mesh.vertex_colors[idx]
 
 
-def _shared(a: Instance, b: Instance, wa: np.ndarray, wb: np.ndarray, config: OverlapConfig):
+def _shared(a: Instance, b: Instance, wa: np.ndarray, wb: np.ndarray, min_shared: float):
     """(manifold a, manifold b, shared manifold, shared volume m^3) of two instances with world vertices
-    ``wa`` / ``wb``, or None when they share less than ``config.min_shared`` of the smaller one."""
+    ``wa`` / ``wb``, or None when they share no more than ``min_shared`` of the smaller one."""
     if (wa.max(0) < wb.min(0)).any() or (wb.max(0) < wa.min(0)).any():
         return None  # boxes apart: nothing shared
     ma, mb, shared = intersection(wa, a.mesh.faces, wb, b.mesh.faces, "overlap removal")
     volume = shared.volume()
-    if volume <= config.min_shared * min(ma.volume(), mb.volume()):
+    if volume <= min_shared * min(ma.volume(), mb.volume()):
         return None
     return ma, mb, shared, volume
 
@@ -186,7 +191,7 @@ def resolve_overlaps(
     for ai, i in enumerate(solid):
         for j in solid[ai + 1 :]:
             wi, wj = _world(out[i]), _world(out[j])
-            found = _shared(out[i], out[j], wi, wj, config)
+            found = _shared(out[i], out[j], wi, wj, config.min_shared)
             if found is None:
                 continue
             mi, mj, shared, volume = found
@@ -208,16 +213,33 @@ def resolve_overlaps(
                 continue
             out[i], out[j] = new_i, new_j
             notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side)")
+    out, deformable_notes = cut_by_deformables(out, config)
+    return out, notes + deformable_notes
+
+
+def cut_by_deformables(instances: list[Instance], config: OverlapConfig | None = None) -> tuple[list[Instance], list[str]]:
+    """Static and rigid instances sharing volume with a deformable at the first frame, cut by it.
+
+    A deformable keeps its one topology, so the solid one gives way (``it - deformable``), however
+    little they share (``deformable_min_shared``). Run before assembly (by :func:`resolve_overlaps`)
+    and again after it (:func:`ovow.physics.assemble.assemble`): levelling a tall neighbour by a
+    degree moves its top 2 mm into the soft object beside it. Returns the new list (same order) and
+    a note per change made or refused.
+    """
+    config = config or OverlapConfig()
+    out = list(instances)
+    notes: list[str] = []
+    solid = [i for i, inst in enumerate(out) if inst.motion != Motion.DEFORMABLE]
     for d in (k for k, inst in enumerate(out) if inst.motion == Motion.DEFORMABLE):
         for i in solid:
-            found = _shared(out[i], out[d], _world(out[i]), _world(out[d]), config)
+            found = _shared(out[i], out[d], _world(out[i]), _world(out[d]), config.deformable_min_shared)
             if found is None:
                 continue
             mi, md, _, volume = found
             cut = _instance_from(out[i], mi - md)
             if cut is None:
-                notes.append(f"{out[i].label} and {out[d].label} share {volume * 1e6:.0f} cm^3; the cut failed, left as is")
+                notes.append(f"{out[i].label} and {out[d].label} share {volume * 1e6:.2f} cm^3; the cut failed, left as is")
                 continue
             out[i] = cut
-            notes.append(f"{out[i].label} cut by {out[d].label} ({volume * 1e6:.0f} cm^3 shared, deformable)")
+            notes.append(f"{out[i].label} cut by {out[d].label} ({volume * 1e6:.2f} cm^3 shared, deformable)")
     return out, notes
