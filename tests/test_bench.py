@@ -129,6 +129,8 @@ def test_verify_adds_stability_and_survives_a_mujoco_failure(sequences, tmp_path
     record = result.records[0]
     assert record["status"] == "ok" and record["metrics"]["stable"] in (0.0, 100.0)
     assert isinstance(record["verify_failed"], list)
+    assert set(record["verify_motion"]) == {o["match"] for o in record["objects"] if o["match"]}
+    assert all(m["max_cm"] >= 0 for m in record["verify_motion"].values())
     assert (record["verify_failed"] == []) == (record["metrics"]["stable"] == 100.0 and record["metrics"]["valid"] == 100.0)
 
     first = []

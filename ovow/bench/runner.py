@@ -218,18 +218,23 @@ class _PeakMemory:
         return False
 
 
-def _verify(scene: Scene) -> tuple[bool, bool | None, list[str]]:
-    """(stable, valid, labels of the objects that moved or started out of contact) from ``ovow.verify``.
+def _verify(scene: Scene, record: dict) -> tuple[bool, bool | None]:
+    """(stable, valid) from ``ovow.verify``; valid is None when the report has no such field.
 
-    valid is None when the report has no such field. The labels say which object failed, which a
-    scene's two booleans cannot.
+    ``record`` gets the labels of the objects that moved or started out of contact
+    (``verify_failed``) and how far each object moved (``verify_motion``: cm and degrees at
+    most): which object failed, and how close the others came, which a scene's two booleans
+    cannot say.
     """
     import ovow
 
     report = ovow.verify(scene)
     valid = getattr(report, "valid", None)
-    failed = [o.label for o in getattr(report, "objects", ()) if not (o.stable and o.valid)]
-    return bool(report.stable), None if valid is None else bool(valid), failed
+    objects = getattr(report, "objects", ())
+    record["verify_failed"] = [o.label for o in objects if not (o.stable and o.valid)]
+    record["verify_motion"] = {o.label: {"max_cm": 100.0 * o.max_displacement, "max_deg": o.max_rotation}
+                               for o in objects if hasattr(o, "max_displacement")}
+    return bool(report.stable), None if valid is None else bool(valid)
 
 
 def score_scene(job: SceneJob, config: BenchConfig) -> dict:
@@ -263,7 +268,7 @@ def score_scene(job: SceneJob, config: BenchConfig) -> dict:
             stable, in_contact = False, False
             if pred.instances:
                 try:
-                    stable, in_contact, record["verify_failed"] = _verify(pred)
+                    stable, in_contact = _verify(pred, record)
                 except OvowError as exc:
                     record["verify_error"] = f"{type(exc).__name__}: {exc}"
             metrics["stable"] = 100.0 * stable
