@@ -63,8 +63,10 @@ class FlexConfig:
     poisson: float = 0.3
     #: elastic damping (s)
     damping: float = 0.002
-    #: collision radius of the flex elements (m)
-    radius: float = 0.001
+    #: collision radius of the flex elements (m). A solid that gave way to a deformable (the overlap stage) ends
+    #: exactly on its surface, so the radius is how deep the flex starts inside it: 1 mm over a sponge's face
+    #: tipped the light wall beside it 25-30 deg in verify (deformable seed 8), 0.2 mm 6-9 deg
+    radius: float = 0.0002
     #: contact softness (MuJoCo solref: time constant s, damping ratio)
     solref: tuple[float, float] = (0.01, 1.0)
     #: contact impedance (MuJoCo solimp)
