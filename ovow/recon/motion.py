@@ -70,9 +70,9 @@ class MotionConfig:
     tau_free_space_still: float = 0.05
     #: m, and as a fraction of the size (the larger counts): rise of the rigid-fit residual on
     #: still-view frames that means deformation, on enough of them (``shape_share``). Rigid and static
-    #: objects stay within 0.6 mm there at any size (suite 4d seeds 0-11 and deformable 0-9 with the
-    #: given masks, 9-43 cm), 1.0 mm for a 7 cm bar mostly hidden under a slab; squashed balls reach
-    #: 3.2-4.2 mm, slabs bent at one end only 1.9-3.6 mm (the tracked pose tilts to follow the bend),
+    #: objects stay within 0.66 mm there at any size (suite 4d seeds 0-11 and deformable 0-9 with the
+    #: given masks, 7-43 cm), 0.72 mm for a 7 cm bar mostly hidden under a slab; squashed balls reach
+    #: 2.8-5.1 mm, slabs bent at one end only 1.9-3.6 mm (the tracked pose tilts to follow the bend),
     #: so the size term is small
     tau_shape_still: float = 0.0015
     tau_shape_still_rel: float = 0.005

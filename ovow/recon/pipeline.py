@@ -398,7 +398,7 @@ def _assemble(scene: Scene, cloud: np.ndarray, timings: dict) -> Scene:
     return out
 
 
-@open3d_single_threaded()  # the same input gives the same scene, bit for bit
+@open3d_single_threaded()  # Open3D's reductions in a fixed order: the same input, the same scene (see threads.py)
 def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str], warnings: list[str],
                 timings: dict) -> tuple[Scene, np.ndarray]:
     """Stages 1-3 and lighting; returns the scene (world = camera 0) and background points for assembly."""

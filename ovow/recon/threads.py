@@ -9,6 +9,11 @@ thread alone, and the cores are still used by objects built in parallel
 users, so overlapping blocks in two threads keep the limit until the last one ends, and
 then the limit from before the first is restored. (torch's thread count is per thread:
 :mod:`ovow.recon.deform` sets and restores it on its own thread.)
+
+Not covered: Open3D 0.20's tensor RGB-D odometry with ``Method.Hybrid`` (the camera stage under a
+moving camera) gives other poses in other processes even on one thread, and its first call in a
+process differs from the later ones (``PointToPlane`` and ``Intensity`` repeat exactly), so a
+reconstruction under a moving camera can differ from run to run (BENCHMARKS.md).
 """
 
 from __future__ import annotations
