@@ -19,8 +19,10 @@ flat on its nearest resting face (``level_tilt_deg``, see
 :func:`ovow.physics.contact.level_on_ground`), an object on the ground whose contact does not
 hold its centre of mass gets a flat foot under it (``foot_max``, see :mod:`ovow.physics.foot`),
 a drop stops on the first surface below, floor
-candidates must be filmed from above (``max_camera_roll_deg``), and candidates are scored
-per object (see :func:`ovow.physics.ground.score_plane`).
+candidates must be filmed from above (``max_camera_roll_deg``), candidates are scored
+per object (see :func:`ovow.physics.ground.score_plane`), and a static or rigid object that
+placing left sharing volume with a deformable at the first frame is cut by it
+(:func:`ovow.recon.overlap.cut_by_deformables`: the flex would start inside it and push it over).
 
 What changed is recorded in ``scene.meta["assembly"]`` (``ovow inspect`` shows it).
 """
