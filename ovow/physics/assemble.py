@@ -92,7 +92,7 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
         from ovow.recon.overlap import cut_by_deformables
 
         # placing moved the solids (levelled, lifted, dropped): a flex must not start inside one
-        instances, cuts = cut_by_deformables(list(shifted.instances))
+        instances, cuts = cut_by_deformables(shifted.instances)
         shifted = shifted.with_instances(instances)
     meta = thaw(scene.meta)
     meta["assembly"] = {

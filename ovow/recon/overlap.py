@@ -34,6 +34,7 @@ cut runs again after assembly (:func:`cut_by_deformables`), which moves the soli
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -217,14 +218,14 @@ def resolve_overlaps(
     return out, notes + deformable_notes
 
 
-def cut_by_deformables(instances: list[Instance], config: OverlapConfig | None = None) -> tuple[list[Instance], list[str]]:
+def cut_by_deformables(instances: Sequence[Instance], config: OverlapConfig | None = None) -> tuple[list[Instance], list[str]]:
     """Static and rigid instances sharing volume with a deformable at the first frame, cut by it.
 
     A deformable keeps its one topology, so the solid one gives way (``it - deformable``), however
     little they share (``deformable_min_shared``). Run before assembly (by :func:`resolve_overlaps`)
-    and again after it (:func:`ovow.physics.assemble.assemble`): levelling a tall neighbour by a
-    degree moves its top 2 mm into the soft object beside it. Returns the new list (same order) and
-    a note per change made or refused.
+    and again after it (:func:`ovow.physics.assemble.assemble`), which levels, lifts and drops the
+    solids: deformable seed 2's pusher was 0.92 cm^3 inside its sponge in the assembled scene.
+    Returns the new list (same order) and a note per change made or refused.
     """
     config = config or OverlapConfig()
     out = list(instances)

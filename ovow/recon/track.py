@@ -30,9 +30,10 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   model, refined by ICP; among the candidates within ``pick_margin`` of the best fitness the one
   closest to the prediction is kept (a symmetric object fits several poses), and the frame is
   listed in ``TrackResult.reregistered``. Sampling and RANSAC are seeded and single-threaded,
-  and the pipeline runs Open3D one thread per call (:mod:`ovow.recon.threads`), so a track is
-  the same run to run even where neither geometry nor texture decides a motion (a mug spun
-  with its handle out of view).
+  and the pipeline runs Open3D one thread per call (:mod:`ovow.recon.threads`), which took away
+  the spread of ICP's reductions. A track can still differ run to run where neither geometry nor
+  texture decides a motion: two runs of suite 4d seed 11 (still camera) start the backward pass
+  2.5e-8 apart and end 1.2 cm apart (source not found; see BENCHMARKS.md).
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
