@@ -81,13 +81,49 @@ def test_tube_cavity_is_continued_behind_its_near_wall(tube_view):
                                          config=MeshConfig(revolution_completion=False))
     assert mesh.watertight
     iou, iou_plain = _iou(mesh, pose, tube), _iou(plain, plain_pose, tube)
-    assert iou > 0.42 and iou > iou_plain + 0.15, (iou, iou_plain)
+    assert iou > 0.6 and iou > iou_plain + 0.15, (iou, iou_plain)  # 0.67 (0.63 before the fitted axis)
     # the cavity stops above the support: a hidden floor ``cavity_floor`` thick is kept
     import trimesh
 
     tm = trimesh.Trimesh(transform(mesh.vertices, pose), mesh.faces)
     assert tm.contains([[0.0, 0.0, 0.5 * MeshConfig().cavity_floor]])[0]
     assert not tm.contains([[0.0, 0.0, 0.03]])[0]
+
+
+def test_revolution_axis_and_radii_come_from_the_seen_outside(tube_view):
+    """The axis is fitted to the near outside (not pulled by the far wall's inside, seen through the
+    opening), and the outside radius and wall thickness are measured from the depth samples."""
+    from ovow.recon.completion import _revolution_axis, _seen_radii
+    from ovow.recon.geometry import backproject
+    from ovow.scene import invert_se3
+
+    tube, seq, masks = tube_view
+    camera = _camera()
+    pts, _ = backproject(seq[0].depth, camera.K[0], masks[0])
+    world = transform(pts, invert_se3(camera.world_to_camera[0]))
+    eye = invert_se3(camera.world_to_camera[0])[:3, 3]
+    up, voxel = np.array([0.0, 0.0, 1.0]), 0.002
+    axis = _revolution_axis(world, up, np.array([0.002, -0.0015, 0.0]), eye, voxel)
+    assert np.linalg.norm(axis[:2]) < 3e-4, axis
+    outer, wall = _seen_radii(world, np.zeros(3), up, eye, 0.0, 50, voxel)
+    seen = np.isfinite(outer)
+    assert seen.sum() > 30 and np.abs(outer[seen] - 0.04).max() < 1e-3
+    assert wall == pytest.approx(0.005, abs=1e-3)
+
+
+def test_a_pipe_half_hidden_by_a_neighbour_is_still_hollow():
+    """A box in front hides the lower half of each ring behind the near wall: the hidden interior is
+    still grown (it was blocked at the first hidden voxel and the pipe came out half solid)."""
+    tube = _tube()
+    box = _box([0.12, 0.03, 0.045])
+    box = Mesh(box.vertices + [0.09, 0.03, 0.0], box.faces)
+    camera = _camera()
+    seq, masks = _view([tube, box], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    blocked, blocked_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                             config=MeshConfig(vessel_hidden_fraction=0.0))
+    iou, iou_blocked = _iou(mesh, pose, tube), _iou(blocked, blocked_pose, tube)
+    assert iou > 0.6 and iou > iou_blocked + 0.15, (iou, iou_blocked)  # measured 0.66 / 0.40
 
 
 def test_cup_floor_is_kept():

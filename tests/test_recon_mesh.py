@@ -196,6 +196,44 @@ def test_bad_inputs_say_what_is_wrong(single_view):
 
 
 
+def test_grid_centres_and_cropped_distance_field_match_the_whole_grid():
+    """The broadcast centres equal the unravelled ones; the distance field cropped to the occupancy's
+    box equals the whole grid's within four voxels of it and keeps its sign everywhere."""
+    import ovow.recon.mesh as M
+    from scipy import ndimage
+
+    grid = M._Grid(np.array([0.1, -0.2, 0.05]), 0.003, (9, 7, 11))
+    assert np.allclose(grid.all_centers(), grid.centers(np.arange(np.prod(grid.shape))), atol=1e-6)
+
+    occ = np.zeros((40, 30, 35), bool)
+    occ[8:14, 9:20, 0:3] = True  # a thin plate at the grid's border
+    occ[8:10, 9:20, 3:22] = True  # and a standing leg: an L
+    whole = np.where(occ, 0.5 - ndimage.distance_transform_edt(occ), ndimage.distance_transform_edt(~occ) - 0.5)
+    cropped = M._occupancy_sdf(occ)
+    near = whole <= 3.5
+    assert np.array_equal(cropped[near], whole[near])
+    assert np.array_equal(cropped < 0, occ) and (cropped[~near] >= 3.5).all()
+    with pytest.raises(ReconstructionError, match="empty"):
+        M._occupancy_sdf(np.zeros((4, 4, 4), bool))
+
+
+def test_voxel_grid_keeps_to_its_budget():
+    """A 40 cm object at the fine default voxel would need ~25 M voxels: the voxel coarsens to the budget;
+    a 15 cm one keeps the fine voxel; a soft template keeps its own coarser one."""
+    import ovow.recon.mesh as M
+
+    up = np.array([0.0, 0.0, 1.0])
+    big = np.random.default_rng(0).uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.4], (2000, 3))
+    config = M.MeshConfig()
+    grid = M._Grid.around(big, up, 0.0, config)
+    assert grid.voxel > config.voxel_max and np.prod(grid.shape) <= 1.05 * config.max_voxels
+    small = big * 0.375  # 15 cm
+    extent = np.ptp(small, axis=0).max()
+    assert M._Grid.around(small, up, 0.0, config).voxel == pytest.approx(extent * config.voxel_fraction)
+    soft = M.MeshConfig(soft_template=True)
+    assert M._Grid.around(small, up, 0.0, soft).voxel == pytest.approx(extent * soft.soft_voxel_fraction)
+
+
 def test_a_pinched_level_set_is_retried_smoothed(monkeypatch):
     """Marching cubes can pinch two solids into one edge shared by four faces (seen on a small
     bracket, 4d seed 0): the surface stage retries on a smoothed field instead of dropping the object."""

@@ -41,10 +41,16 @@ log = logging.getLogger("ovow.recon")
 
 #: rotations (degrees) at which the observed surface is tested for revolution symmetry
 _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+#: surface points this far round behind the axis (cosine of the angle from the camera's side) are a far
+#: wall's inside seen through an opening (a vase's shoulder is seen to -0.24)
+_FAR_WALL_COS = -0.5
+#: height slabs of the revolution-axis fit (each its own radius)
+_REVOLUTION_SLABS = 8
 
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
-             surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config) -> np.ndarray:
+             surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config,
+             eye: np.ndarray | None = None) -> np.ndarray:
     """Completed occupancy (N,) bool over the grid (see module docstring).
 
     Parameters
@@ -58,6 +64,8 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     up : (3,) unit normal of the support, fusion frame
     support_d : support plane offset (``up . x + d = 0``), None when no support is known
     config : :class:`~ovow.recon.mesh.MeshConfig`
+    eye : (3,) the anchor camera's centre, fusion frame (the revolution axis is fitted to the surface
+        facing it); None: the half-turn axis is kept
     """
     from scipy import ndimage
 
@@ -76,7 +84,11 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
                         for a in _REVOLUTION_TEST_ANGLES)
         log.debug("revolution test: %.1f %% of the rotated surface leaves H", 100 * violation)
         if violation <= config.revolution_max_violation:
-            revolved, hollow = _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config)
+            if eye is not None:
+                axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
+            keep = _half_turn_kept(grid, occ, axis, up)
+            revolved, hollow = _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config,
+                                         surface_pts, eye)
             keep &= revolved
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
@@ -131,6 +143,57 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
     return best
 
 
+def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye: np.ndarray,
+                     voxel: float) -> np.ndarray:
+    """A point of the vertical axis that best fits ``points`` (P, 3) as a surface of revolution.
+
+    The half-turn search resolves the axis only to about a voxel through violation counts, and a
+    revolved hidden side doubles the error (its wall lands twice as far off). Here the seen surface
+    on the camera's side of the axis (``eye``: the far wall's inside, seen through an opening, and
+    the near outside fit one circle of a middle radius 2.5 mm off) is cut into height slabs, each a
+    circle of its own radius about one shared axis, fitted robustly (a can's top face in the top
+    slab). Returns ``start`` when the fit is not constrained (too few points, a far move).
+    """
+    from scipy.optimize import least_squares
+
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    rel = points - start
+    uv, h = rel @ np.stack([a, b], axis=1), rel @ up
+    toward = (eye - start) @ np.stack([a, b], axis=1)
+    front = uv @ toward > 0.0
+    uv, h = uv[front], h[front]
+    if len(h) < 100:
+        return start
+    edges = np.linspace(h.min(), h.max() + 1e-9, _REVOLUTION_SLABS + 1)
+    slab = np.clip(np.searchsorted(edges, h, side="right") - 1, 0, _REVOLUTION_SLABS - 1)
+    counts = np.bincount(slab, minlength=_REVOLUTION_SLABS)
+    use = counts[slab] >= 20
+    if use.sum() < 100:
+        return start
+    uv, slab = uv[use], slab[use]
+    # each slab starts at its outermost radius: the outside wall (a cup's inside, a can's top are nearer)
+    r0 = np.array([np.percentile(np.linalg.norm(uv[slab == k], axis=1), 95) if (slab == k).any() else 0.0
+                   for k in range(_REVOLUTION_SLABS)])
+
+    def residuals(x, uv, slab):
+        return np.linalg.norm(uv - x[:2], axis=1) - x[2:][slab]
+
+    x0 = np.concatenate([[0.0, 0.0], r0])
+    # a redescending loss first (other radii in a slab: the top face, a far wall's inside), then a plain
+    # fit to the points within half a voxel of it
+    fit = least_squares(residuals, x0, loss="cauchy", f_scale=voxel / 4, args=(uv, slab))
+    near = np.abs(residuals(fit.x, uv, slab)) < voxel / 2
+    if near.sum() < 100:
+        return start
+    fit = least_squares(residuals, fit.x, args=(uv[near], slab[near]))
+    shift = fit.x[:2]
+    if not fit.success or np.linalg.norm(shift) > 4 * voxel:  # a short arc: the centre is ill-posed
+        return start
+    return start + shift[0] * a + shift[1] * b
+
+
 def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> np.ndarray:
     """(N,) bool: voxels of ``H`` whose half-turn image is in ``H``."""
     h_idx = np.flatnonzero(occ)
@@ -140,7 +203,8 @@ def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> 
     return kept
 
 
-def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config):
+def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config,
+              surface_pts: np.ndarray, eye: np.ndarray | None):
     """(N,) bool voxels whose ring about the axis is in ``H``, less the continued cavities; and (N,) bool
     the voxels of a vessel's interior (see :func:`_vessel_interior`)."""
     # height along the axis and distance from it, per voxel, from the grid's three 1-D coordinates
@@ -171,13 +235,60 @@ def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d:
     for k in range(nh - 2, -1, -1):  # downwards, one layer at a time
         cavity[:, k] |= cavity[:, k + 1] & ~blocked[:, k] & ~floor[k]
     surface = per_cell(observed & (np.abs(tsdf) * config.trunc_voxels <= 1.0)) > 0
-    vessel = _vessel_interior(free & enclosed, surface, per_cell(foreign) > 0, floor, grid.voxel, config)
-    empty = (free | cavity | vessel)[ri, hi]
-    return occ & ~empty, vessel[ri, hi]
+    hidden = per_cell(foreign) > config.vessel_hidden_fraction * count
+    outer_r, wall_r = _seen_radii(surface_pts, axis, up, eye, h.min(), nh, grid.voxel)
+    vessel = _vessel_interior(free & enclosed, surface, hidden, floor, grid.voxel, config, outer_r, wall_r)
+    inside = vessel[ri, hi]
+    known = np.isfinite(outer_r)[hi]
+    if np.isfinite(wall_r):
+        # where the outside was seen, the interior ends one wall inside it, to the voxel (not the profile
+        # cell); never thinner than a voxel, which marching cubes could not close
+        ends = known & inside
+        inside[ends] = rho[ends] < (outer_r[hi[ends]] - max(wall_r, grid.voxel))
+    # ... and the solid ends at the seen outside: a ring's outer cells are in H up to the carving margin
+    # beyond the surface, and the revolved far side would keep them (a pipe 2 mm too wide behind)
+    beyond = np.zeros_like(known)
+    beyond[known] = rho[known] > outer_r[hi[known]]
+    empty = (free | cavity)[ri, hi] | inside | beyond
+    return occ & ~empty, inside
+
+
+def _seen_radii(points: np.ndarray, axis: np.ndarray, up: np.ndarray, eye: np.ndarray | None, h0: float, nh: int,
+                voxel: float) -> tuple[np.ndarray, float]:
+    """The outside radius (m) per profile row, NaN where unseen, and the wall thickness (m), NaN when not seen.
+
+    From the seen surface points (P, 3): the outside is the outermost of those on the camera's side of
+    the axis (the TSDF's surface cells reach 1-2 voxels beyond it at the silhouette, where the projective
+    distance is short; the depth samples are exact to the sensor's noise). The wall is the outside less
+    the radius of the far wall's inside, seen through the opening well behind the axis (a vase's
+    shoulder, sloping inwards, is seen a little behind it too), median over the rows that show both.
+    """
+    outer = np.full(nh, np.nan)
+    if eye is None or len(points) == 0:
+        return outer, float("nan")
+    rel = points - axis
+    h = rel @ up
+    flat = rel - h[:, None] * up
+    rho = np.linalg.norm(flat, axis=1)
+    toward = (eye - axis) - ((eye - axis) @ up) * up
+    cos = flat @ (toward / max(float(np.linalg.norm(toward)), 1e-12)) / np.maximum(rho, 1e-12)
+    row = np.rint((h - h0) / voxel).astype(np.int64)
+    inner = np.full(nh, np.nan)
+    for k in np.unique(row[(row >= 0) & (row < nh)]):
+        at = row == k
+        if (at & (cos > 0.0)).sum() >= 3:
+            outer[k] = np.percentile(rho[at & (cos > 0.0)], 90)
+        far = at & (cos < _FAR_WALL_COS)
+        if far.sum() >= 3 and np.isfinite(outer[k]):
+            inner[k] = np.median(rho[far])
+    walls = outer - inner
+    walls = walls[np.isfinite(walls) & (walls > 0.5 * voxel)]
+    return outer, float(np.median(walls)) if len(walls) >= 2 else float("nan")
 
 
 def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarray, floor: np.ndarray,
-                     voxel: float, config) -> np.ndarray:
+                     voxel: float, config, outer_r: np.ndarray | None = None, wall_r: float = float("nan")
+                     ) -> np.ndarray:
     """(R, H) bool profile cells of a thin-walled vessel's hidden interior (cup, vase, pipe).
 
     Free space seen through an opening (``opening``) is grown down and outwards through the
@@ -186,6 +297,9 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
     Applies only when that thickness is at most ``vessel_max_wall`` (a torus's hole is bounded
     by its whole tube: not a vessel). The growth never crosses seen surface, voxels hidden by
     another object, or the floor ``cavity_floor`` above the support.
+
+    ``outer_r`` (H,) and ``wall_r`` (see :func:`_seen_radii`), when known, replace the profile's cell
+    counts: a cell is passable when its inner edge lies a wall inside the seen outside.
     """
     nr = surface.shape[0]
     r = np.arange(nr)[:, None]
@@ -197,9 +311,14 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
     # the seen free space ends a cell short of the wall (H was dilated by one for the free test) and the
     # outermost surface cell holds voxels up to one outside the surface: two cells are not wall
     wall = max(int(np.ceil(np.median(outer[rows] - widest))) - 2, 1)
-    if wall * voxel > config.vessel_max_wall:
+    measured = outer_r is not None and np.isfinite(wall_r)
+    if (wall_r if measured else wall * voxel) > config.vessel_max_wall:
         return np.zeros_like(opening)
-    passable = (r + wall < outer[None, :]) & ~surface & ~foreign & ~floor[None, :]
+    inward = r + wall < outer[None, :]
+    if measured:
+        seen = np.isfinite(outer_r)
+        inward[:, seen] = r * voxel < (outer_r[seen] - wall_r)[None, :]
+    passable = inward & ~surface & ~foreign & ~floor[None, :]
     grown = opening & passable
     while True:  # flood down and sideways (the profile is small: tens of cells a side)
         step = np.zeros_like(grown)

@@ -56,9 +56,19 @@ log = logging.getLogger("ovow.recon")
 class MeshConfig:
     """Defaults of the mesh stage (lengths in metres unless said otherwise)."""
 
-    voxel_fraction: float = 1 / 40  #: voxel size as a fraction of the object's largest observed extent
+    #: voxel size as a fraction of the object's largest observed extent. Walls of 4-6 mm (vases, tubes, trays,
+    #: bowls) need voxels finer than the wall: 1/40 and a 5 mm ceiling gave suite 4d seeds 0, 1, 3, 5, 8
+    #: (GT masks) Obj-IoU 0.650 against 0.692 with 1/60 and 3 mm
+    voxel_fraction: float = 1 / 60
     voxel_min: float = 0.002  #: floor on the voxel size (thin parts of 4 cm objects survive)
-    voxel_max: float = 0.005  #: ceiling on the voxel size (keeps 40 cm objects at <= 5 mm)
+    voxel_max: float = 0.003  #: ceiling on the voxel size (walls of 4 mm stay more than one voxel thick)
+    #: ... and the grid holds at most this many voxels (a 40 cm object with its margins: ~25 M at 3 mm),
+    #: coarsening the voxel instead: memory and time of the fusion grow with the count
+    max_voxels: int = 8_000_000
+    #: a soft template (``soft_template``) keeps the coarser voxel the deformable suite was measured with:
+    #: at 1/60 and 3 mm the seen-thickness rule left a 2 cm board's template 3.3 cm thick (2.6 at these)
+    soft_voxel_fraction: float = 1 / 40
+    soft_voxel_max: float = 0.005
     max_views: int = 12  #: frames fused and carved besides the anchor (evenly spread)
     trunc_voxels: float = 3.0  #: TSDF truncation distance, in voxels
     carve_margin_voxels: float = 1.5  #: a voxel is free when at least this far in front of the measured depth
@@ -100,6 +110,10 @@ class MeshConfig:
     #: a cavity seen through an opening is grown under the whole hidden wall (a vase's belly) when the
     #: wall at the opening is at most this thick (cups, vases, pipes 4-6 mm; a torus's hole: its 2-4 cm tube)
     vessel_max_wall: float = 0.012
+    #: ... and through rings hidden by another object in at most this fraction of their voxels: a neighbour
+    #: beside a pipe hides part of each ring low down, and blocking at any hidden voxel left the lower
+    #: pipe walls 8-9 mm thick against 5 (suite 4d seed 3)
+    vessel_hidden_fraction: float = 0.5
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
     support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
@@ -158,7 +172,8 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
         occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel,
                                    invert_se3(ref_to_cam[anchor])[:3, 3])]] = False
     if config.symmetric_completion:
-        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config) | held_up
+        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config,
+                       eye=invert_se3(ref_to_cam[anchor])[:3, 3]) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
     colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
@@ -296,7 +311,9 @@ class _Grid:
     def around(cls, points: np.ndarray, up: np.ndarray, plane_d: float | None, config: MeshConfig) -> _Grid:
         lo, hi = points.min(axis=0), points.max(axis=0)
         extent = float(np.max(hi - lo))
-        voxel = float(np.clip(extent * config.voxel_fraction, config.voxel_min, config.voxel_max))
+        fraction, ceiling = ((config.soft_voxel_fraction, config.soft_voxel_max) if config.soft_template
+                             else (config.voxel_fraction, config.voxel_max))
+        voxel = float(np.clip(extent * fraction, config.voxel_min, ceiling))
         pad = config.pad_fraction * extent + 3 * voxel
         lo, hi = lo - pad, hi + pad
         if plane_d is not None:
@@ -306,8 +323,18 @@ class _Grid:
             foot = points - drop[:, None] * up
             lo = np.minimum(lo, foot.min(axis=0) - 3 * voxel)
             hi = np.maximum(hi, foot.max(axis=0) + 3 * voxel)
+        voxel = max(voxel, float(np.prod(hi - lo) / config.max_voxels) ** (1.0 / 3.0))
         shape = tuple(int(s) for s in np.ceil((hi - lo) / voxel).astype(int) + 1)
         return cls(lo, voxel, shape)
+
+    def all_centers(self) -> np.ndarray:
+        """(N, 3) float32 fusion-frame centres of every voxel, in flat-index order (built by broadcasting:
+        unravelling every index of a fine grid took most of the fusion's time)."""
+        axes = [(self.origin[a] + self.voxel * np.arange(self.shape[a])).astype(np.float32) for a in range(3)]
+        out = np.empty((*self.shape, 3), np.float32)
+        for a in range(3):
+            out[..., a] = axes[a].reshape([-1 if b == a else 1 for b in range(3)])
+        return out.reshape(-1, 3)
 
     def centers(self, index: np.ndarray) -> np.ndarray:
         """(N, 3) fusion-frame centres of flat voxel indices (N,)."""
@@ -336,7 +363,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     top = float(np.max(anchor_pts @ up))  # highest seen point, along up
     n = int(np.prod(grid.shape))
     cand = np.arange(n)
-    pts = grid.centers(cand).astype(np.float32)
+    pts = grid.all_centers()
     if plane_d is not None:
         keep = pts @ up + plane_d > 0.0
         cand, pts = cand[keep], pts[keep]
@@ -575,7 +602,7 @@ def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarra
         occ3 = labels == (1 + int(np.argmax(sizes)))
     # signed distance of the occupancy (voxels, negative inside), sharpened by the fused TSDF
     # where the surface was seen and agrees with the occupancy to within two voxels
-    sdf = np.where(occ3, 0.5 - ndimage.distance_transform_edt(occ3), ndimage.distance_transform_edt(~occ3) - 0.5)
+    sdf = _occupancy_sdf(occ3)
     t_vox = tsdf.reshape(grid.shape) * config.trunc_voxels
     use = observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0) & (np.abs(t_vox - sdf) <= 2.0)
     field = np.where(use, t_vox, sdf)
@@ -587,6 +614,28 @@ def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarra
         # edge; a slightly smoothed field opens the pinch (the object's thinnest parts lose a little)
         smooth = ndimage.gaussian_filter(field, 0.7, mode="nearest")
         return _clean(*_marching_cubes(smooth, grid.origin - grid.voxel, grid.voxel), config)
+
+
+def _occupancy_sdf(occ3: np.ndarray, far: float = 10.0) -> np.ndarray:
+    """Signed distance (voxels, negative inside) of a non-empty occupancy (X, Y, Z) bool; ``far`` beyond
+    four voxels of its bounding box.
+
+    The distance transforms run on that grown box only: the grid's margins for hidden depth are mostly
+    empty, and inside the box the result is exact (the nearest free voxel of a solid one, and the
+    nearest solid voxel of a free one, lie in it).
+    """
+    from scipy import ndimage
+
+    nz = np.nonzero(occ3)
+    if len(nz[0]) == 0:
+        raise ReconstructionError("the completed occupancy is empty: no voxel of the object is left to mesh")
+    lo = np.maximum(np.array([a.min() for a in nz]) - 4, 0)
+    hi = np.minimum(np.array([a.max() for a in nz]) + 5, np.array(occ3.shape))
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    sdf = np.full(occ3.shape, far)
+    inner = occ3[box]
+    sdf[box] = np.where(inner, 0.5 - ndimage.distance_transform_edt(inner), ndimage.distance_transform_edt(~inner) - 0.5)
+    return sdf
 
 
 class OpenSurfaceError(ReconstructionError):
