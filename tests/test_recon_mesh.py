@@ -199,8 +199,9 @@ def test_bad_inputs_say_what_is_wrong(single_view):
 def test_grid_centres_and_cropped_distance_field_match_the_whole_grid():
     """The broadcast centres equal the unravelled ones; the distance field cropped to the occupancy's
     box equals the whole grid's within four voxels of it and keeps its sign everywhere."""
-    import ovow.recon.mesh as M
     from scipy import ndimage
+
+    import ovow.recon.mesh as M
 
     grid = M._Grid(np.array([0.1, -0.2, 0.05]), 0.003, (9, 7, 11))
     assert np.allclose(grid.all_centers(), grid.centers(np.arange(np.prod(grid.shape))), atol=1e-6)
