@@ -235,6 +235,25 @@ def test_voxel_grid_keeps_to_its_budget():
     assert M._Grid.around(small, up, 0.0, soft).voxel == pytest.approx(extent * soft.soft_voxel_fraction)
 
 
+def test_voxel_grid_is_padded_behind_the_seen_points():
+    """Seen from a camera at -y, the grid reaches a pad of 0.6 extent behind the points (+y) and 0.15
+    extent elsewhere; without a camera it is padded 0.6 on every side."""
+    import ovow.recon.mesh as M
+
+    up = np.array([0.0, 0.0, 1.0])
+    pts = np.random.default_rng(1).uniform([-0.05, -0.01, 0.0], [0.05, 0.0, 0.1], (2000, 3))  # a seen front face
+    config = M.MeshConfig()
+    grid = M._Grid.around(pts, up, None, config, eye=np.array([0.0, -0.8, 0.05]))
+    lo, hi = grid.origin, grid.origin + grid.voxel * (np.array(grid.shape) - 1)
+    extent = np.ptp(pts, axis=0).max()
+    behind, front = hi[1] - pts[:, 1].max(), pts[:, 1].min() - lo[1]
+    side = pts[:, 0].min() - lo[0]
+    assert behind > config.pad_fraction * extent > front and front == pytest.approx(side, abs=2 * grid.voxel)
+    assert side < 1.5 * config.pad_side_fraction * extent
+    everywhere = M._Grid.around(pts, up, None, config)
+    assert pts[:, 0].min() - everywhere.origin[0] > config.pad_fraction * extent
+
+
 def test_a_pinched_level_set_is_retried_smoothed(monkeypatch):
     """Marching cubes can pinch two solids into one edge shared by four faces (seen on a small
     bracket, 4d seed 0): the surface stage retries on a smoothed field instead of dropping the object."""

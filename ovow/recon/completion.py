@@ -21,10 +21,17 @@ objects resting on a support remove them, each only where the seen surface agree
    seen surface or to a floor ``cavity_floor`` above the support. The continuation never
    crosses voxels hidden by another object (a box standing on a can hides the can's top), so
    occlusion by neighbours never hollows a solid.
+   The axis of revolution is then fitted to the seen outside, slab by slab (:func:`_revolution_axis`:
+   the half-turn search resolves it only to a voxel), and where the depth samples show the outside
+   radius of a height the solid ends there (:func:`_seen_radii`; a ring's outer cells are in ``H`` up
+   to the carving margin beyond the surface).
 3. **Vessel** (within revolution). When the wall around such an opening is thin
    (``vessel_max_wall``), the seen free space is also grown sideways under the hidden wall, up to
    that wall thickness inside the outermost seen surface of each height: a vase's belly, wider
-   than its neck, is hollow too (:func:`_vessel_interior`).
+   than its neck, is hollow too (:func:`_vessel_interior`). The wall is measured from the depth
+   samples where the far wall's inside is seen through the opening, and the interior ends that far
+   inside the seen outside, to the voxel; rings a neighbour hides in part
+   (``vessel_hidden_fraction``) do not stop the growth.
 
 All keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
 were seen (a mug handle) survive; inside a vessel the band is not kept (the band of the rim's inner

@@ -117,7 +117,10 @@ class MeshConfig:
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
     support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
-    pad_fraction: float = 0.6  #: grid margin around the observed points, fraction of the extent (hidden depth)
+    pad_fraction: float = 0.6  #: grid margin behind the observed points, fraction of the extent (hidden depth)
+    #: ... and on the other sides (the frustum grows by perspective; 0.6 all round made the grid 2-3x as big
+    #: and the fine voxels of 1/60 too slow: no-mask seed 0 0.269 s/frame)
+    pad_side_fraction: float = 0.15
     min_points: int = 30  #: fewest valid masked depth pixels at the anchor to attempt a mesh
 
 
@@ -164,7 +167,9 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     up, plane_d = _support_in_ref(support, ref_to_cam[anchor], ref_to_world)
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
-    grid = _Grid.around(anchor_pts, up, plane_d, config)
+    # a soft template keeps the grid padded on every side, as the deformable suite was measured with it
+    eye = None if config.soft_template else invert_se3(ref_to_cam[anchor])[:3, 3]
+    grid = _Grid.around(anchor_pts, up, plane_d, config, eye=eye)
     occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
                                                              plane_d, anchor_pts, config)
     if config.soft_template:
@@ -308,14 +313,26 @@ class _Grid:
     shape: tuple[int, int, int]
 
     @classmethod
-    def around(cls, points: np.ndarray, up: np.ndarray, plane_d: float | None, config: MeshConfig) -> _Grid:
+    def around(cls, points: np.ndarray, up: np.ndarray, plane_d: float | None, config: MeshConfig,
+               eye: np.ndarray | None = None) -> _Grid:
+        """A grid over the seen ``points`` (P, 3) and what may hide behind them from the camera at ``eye``
+        (None: on every side), down to the support ``up . x + plane_d = 0`` when given."""
         lo, hi = points.min(axis=0), points.max(axis=0)
         extent = float(np.max(hi - lo))
         fraction, ceiling = ((config.soft_voxel_fraction, config.soft_voxel_max) if config.soft_template
                              else (config.voxel_fraction, config.voxel_max))
         voxel = float(np.clip(extent * fraction, config.voxel_min, ceiling))
         pad = config.pad_fraction * extent + 3 * voxel
-        lo, hi = lo - pad, hi + pad
+        if eye is None:
+            lo, hi = lo - pad, hi + pad
+        else:
+            # the hidden depth lies behind the seen points along the line of sight: the whole pad that way,
+            # a side pad elsewhere (the anchor's mask frustum cuts what lies further sideways anyway)
+            view = points.mean(axis=0) - np.asarray(eye, np.float64)
+            view /= max(float(np.linalg.norm(view)), 1e-12)
+            side = min(config.pad_side_fraction * extent + 3 * voxel, pad)
+            lo = lo - side - (pad - side) * np.maximum(-view, 0.0)
+            hi = hi + side + (pad - side) * np.maximum(view, 0.0)
         if plane_d is not None:
             # reach down to the support under the observed points, at most one extent + pad below them
             height = points @ up + plane_d
@@ -378,6 +395,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     rows, cols, z = project(transform(pts, ref_to_cam[anchor]), camera.K[anchor])
     inside = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
     r, c = rows[inside], cols[inside]
+    seen_pts = pts[inside]  # the voxels in the anchor view (most of the grid: index it once)
     d0 = seq[anchor].depth[r, c]
     margin = config.carve_margin_voxels * grid.voxel
     behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
@@ -387,25 +405,25 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
             config.foot_occluder_voxels * grid.voxel):
         # what rests on the support stands on its own footprint: hidden space straight below the seen
         # surface is ours too, though it projects outside the mask (a can's foot behind a vase)
-        admitted |= behind & _under_seen(pts[inside], anchor_pts, up, grid.voxel)
+        admitted[behind] |= _under_seen(seen_pts[behind], anchor_pts, up, grid.voxel)
     held = np.zeros(len(r), bool)
     if not config.soft_template:
         lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
         on_top = _resting_on_top(seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts,
                                  up, lateral, config.resting_tol_voxels * grid.voxel)
         if len(on_top):
-            below_top = pts[inside] @ up.astype(np.float32) <= top
+            below_top = seen_pts @ up.astype(np.float32) <= top
             # ... straight back along the line of sight from our seen width, not the whole footprint of a
             # slab lying across us
-            u_seen, u = anchor_pts @ lateral, pts[inside] @ lateral
-            held = (behind & below_top & (u >= u_seen.min()) & (u <= u_seen.max())
-                    & _under_seen(pts[inside], on_top, up, grid.voxel))
+            u_seen, u = anchor_pts @ lateral, seen_pts @ lateral.astype(np.float32)
+            held = behind & below_top & (u >= u_seen.min()) & (u <= u_seen.max())
+            held[held] = _under_seen(seen_pts[held], on_top, up, grid.voxel)
             log.debug("something rests on the object: %d hidden voxels under it are held up", int(held.sum()))
             admitted |= held
     # outside our own mask (hidden by another object, or in the dilation ring next to one) only up to
     # our highest seen point: what hides the space above is resting on us (a mug on a book)
     by_other = admitted & (mask0[r, c] == 0)
-    over = by_other & (pts[inside] @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
+    over = by_other & (seen_pts @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
     admitted &= ~over
     inside[inside] = admitted
     by_other, held = by_other[admitted], held[admitted]
@@ -485,7 +503,7 @@ def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: flo
     a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)
     basis = np.stack([a, np.cross(up, a)], axis=1)
-    uv_seen, uv = seen @ basis, points @ basis
+    uv_seen, uv = seen @ basis, points @ basis.astype(points.dtype)
     lo = uv_seen.min(axis=0) - 2 * voxel
     cells = np.floor((uv_seen - lo) / voxel).astype(np.int64)
     shape = tuple(cells.max(axis=0) + 3)
@@ -496,7 +514,7 @@ def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: flo
     ok = np.all((ij >= 0) & (ij < np.array(shape)), axis=1)
     under = np.zeros(len(points), bool)
     under[ok] = foot[ij[ok, 0], ij[ok, 1]]
-    return under & (points @ up <= float(np.max(seen @ up)))
+    return under & (points @ up.astype(points.dtype) <= float(np.max(seen @ up)))
 
 
 def _across_view(seen: np.ndarray, up: np.ndarray, eye: np.ndarray) -> np.ndarray:
