@@ -115,7 +115,9 @@ def test_flex_is_unstrained_at_the_start_frame(tmp_path):
             mujoco.mj_forward(model, data)
             flex_q = data.qpos  # the flex's slide joints: its mocap parent has none
             if t == frame:
-                np.testing.assert_allclose(flex_q, 0.0, atol=1e-4)  # no strain to spring back from (microns: tets vs grid)
+                # no strain to spring back from: microns (tets vs grid); pytetwild's tetrahedra differ from call
+                # to call: a fresh-clone CI run reached 0.107 mm (six local runs stayed under 0.1); the strained frames move > 1 mm
+                np.testing.assert_allclose(flex_q, 0.0, atol=2.5e-4)
             else:
                 assert np.abs(flex_q).max() > 1e-3
             # every keyframe still reproduces its frame's surface (an affine squash is exact)
