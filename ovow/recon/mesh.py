@@ -57,8 +57,8 @@ class MeshConfig:
     """Defaults of the mesh stage (lengths in metres unless said otherwise)."""
 
     #: voxel size as a fraction of the object's largest observed extent. Walls of 4-6 mm (vases, tubes, trays,
-    #: bowls) need voxels finer than the wall: 1/40 and a 5 mm ceiling gave suite 4d seeds 0, 1, 3, 5, 8
-    #: (GT masks) Obj-IoU 0.650 against 0.692 with 1/60 and 3 mm
+    #: bowls) need voxels finer than the wall: against 1/40 and a 5 mm ceiling, suite 4d (GT masks) Obj-IoU
+    #: 0.696 -> 0.726 on seeds 0-5 and 0.648 -> 0.675 on 6-11 (BENCHMARKS.md, session 8)
     voxel_fraction: float = 1 / 60
     voxel_min: float = 0.002  #: floor on the voxel size (thin parts of 4 cm objects survive)
     voxel_max: float = 0.003  #: ceiling on the voxel size (walls of 4 mm stay more than one voxel thick)
