@@ -118,7 +118,7 @@ class MeshConfig:
     max_vertices: int = 5000  #: vertex budget after quadric decimation
     support_ring: float = 0.5  #: without a support given, search it in a ring this wide (x sqrt(mask area)) around the mask
     pad_fraction: float = 0.6  #: grid margin behind the observed points, fraction of the extent (hidden depth)
-    #: ... and on the other sides (the frustum grows by perspective; 0.6 all round made the grid 2-3x as big
+    #: ... and on the other sides (the frustum grows by perspective; 0.6 all round made the grid ~3x as big
     #: and the fine voxels of 1/60 too slow: no-mask seed 0 0.269 s/frame)
     pad_side_fraction: float = 0.15
     min_points: int = 30  #: fewest valid masked depth pixels at the anchor to attempt a mesh
