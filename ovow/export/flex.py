@@ -65,7 +65,8 @@ class FlexConfig:
     damping: float = 0.002
     #: collision radius of the flex elements (m). A solid that gave way to a deformable (the overlap stage) ends
     #: exactly on its surface, so the radius is how deep the flex starts inside it: 1 mm over a sponge's face
-    #: tipped the light wall beside it 25-30 deg in verify (deformable seed 8), 0.2 mm 6-9 deg
+    #: tipped the light wall beside it 25-30 deg in verify (deformable seed 8), 0.2 mm 6-9 deg (ae0ce93; with the
+    #: finer mesh voxels of session 8 that wall tips 17-25 deg again, see BENCHMARKS.md, Deformables)
     radius: float = 0.0002
     #: contact softness (MuJoCo solref: time constant s, damping ratio)
     solref: tuple[float, float] = (0.01, 1.0)

@@ -44,6 +44,8 @@ import logging
 
 import numpy as np
 
+from ovow.recon.geometry import horizontal_basis
+
 log = logging.getLogger("ovow.recon")
 
 #: rotations (degrees) at which the observed surface is tested for revolution symmetry
@@ -93,7 +95,7 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
         if violation <= config.revolution_max_violation:
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
-            keep = _half_turn_kept(grid, occ, axis, up)
+                keep = _half_turn_kept(grid, occ, axis, up)
             revolved, hollow = _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config,
                                          surface_pts, eye)
             keep &= revolved
@@ -133,9 +135,7 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
         return 1.0 - out[0], out[1]
 
     # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
-    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(up, a)
+    a, b = horizontal_basis(up)
     span = 0.5 * float(np.ptp(probe_h @ np.stack([a, b], axis=1), axis=0).max())
     best = probe_s.mean(axis=0)
     floor = None
@@ -163,9 +163,7 @@ def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye:
     """
     from scipy.optimize import least_squares
 
-    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(up, a)
+    a, b = horizontal_basis(up)
     rel = points - start
     uv, h = rel @ np.stack([a, b], axis=1), rel @ up
     toward = (eye - start) @ np.stack([a, b], axis=1)
@@ -294,8 +292,7 @@ def _seen_radii(points: np.ndarray, axis: np.ndarray, up: np.ndarray, eye: np.nd
 
 
 def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarray, floor: np.ndarray,
-                     voxel: float, config, outer_r: np.ndarray | None = None, wall_r: float = float("nan")
-                     ) -> np.ndarray:
+                     voxel: float, config, outer_r: np.ndarray, wall_r: float) -> np.ndarray:
     """(R, H) bool profile cells of a thin-walled vessel's hidden interior (cup, vase, pipe).
 
     Free space seen through an opening (``opening``) is grown down and outwards through the
@@ -305,7 +302,7 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
     by its whole tube: not a vessel). The growth never crosses seen surface, voxels hidden by
     another object, or the floor ``cavity_floor`` above the support.
 
-    ``outer_r`` (H,) and ``wall_r`` (see :func:`_seen_radii`), when known, replace the profile's cell
+    ``outer_r`` (H,) and ``wall_r`` (see :func:`_seen_radii`), where not NaN, replace the profile's cell
     counts: a cell is passable when its inner edge lies a wall inside the seen outside.
     """
     nr = surface.shape[0]
@@ -318,7 +315,7 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
     # the seen free space ends a cell short of the wall (H was dilated by one for the free test) and the
     # outermost surface cell holds voxels up to one outside the surface: two cells are not wall
     wall = max(int(np.ceil(np.median(outer[rows] - widest))) - 2, 1)
-    measured = outer_r is not None and np.isfinite(wall_r)
+    measured = np.isfinite(wall_r)
     if (wall_r if measured else wall * voxel) > config.vessel_max_wall:
         return np.zeros_like(opening)
     inward = r + wall < outer[None, :]

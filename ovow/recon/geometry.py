@@ -31,6 +31,14 @@ def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return out
 
 
+def horizontal_basis(up: np.ndarray) -> np.ndarray:
+    """(2, 3) rows: two orthonormal directions across the unit vector ``up`` (a right-handed
+    frame with it: ``cross(row 0, row 1) == up``)."""
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(up, a)])
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None, *, stride: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points of the valid pixels of a depth map (paper eq. 3).

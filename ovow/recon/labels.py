@@ -18,6 +18,8 @@ import colorsys
 
 import numpy as np
 
+from ovow.recon.geometry import horizontal_basis
+
 #: (upper hue bound in degrees, name); hue wraps round to red
 _HUES = ((15, "red"), (40, "orange"), (70, "yellow"), (160, "green"), (200, "cyan"), (260, "blue"),
          (300, "purple"), (345, "pink"), (361, "red"))
@@ -43,10 +45,7 @@ def colour_name(colors: np.ndarray) -> str:
 def _basis(up: np.ndarray) -> np.ndarray:
     """(3, 3) rows: two horizontal axes and ``up``."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
-    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(up, helper)
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(up, x), up])
+    return np.vstack([horizontal_basis(up), up])
 
 
 def _circle_residual(xy: np.ndarray) -> tuple[float, float]:

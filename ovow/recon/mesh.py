@@ -45,7 +45,7 @@ import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
 from ovow.recon.completion import complete
-from ovow.recon.geometry import backproject, project, transform
+from ovow.recon.geometry import backproject, horizontal_basis, project, transform
 from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
@@ -167,18 +167,16 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     up, plane_d = _support_in_ref(support, ref_to_cam[anchor], ref_to_world)
     views = _select_views(seq, camera, masks, anchor, anchor_pts, ref_to_cam, config)
 
+    eye = invert_se3(ref_to_cam[anchor])[:3, 3]  # the anchor camera's centre, fusion frame
     # a soft template keeps the grid padded on every side, as the deformable suite was measured with it
-    eye = None if config.soft_template else invert_se3(ref_to_cam[anchor])[:3, 3]
-    grid = _Grid.around(anchor_pts, up, plane_d, config, eye=eye)
+    grid = _Grid.around(anchor_pts, up, plane_d, config, eye=None if config.soft_template else eye)
     occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
                                                              plane_d, anchor_pts, config)
     if config.soft_template:
         idx = np.flatnonzero(occ)
-        occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel,
-                                   invert_se3(ref_to_cam[anchor])[:3, 3])]] = False
+        occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel, eye)]] = False
     if config.symmetric_completion:
-        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config,
-                       eye=invert_se3(ref_to_cam[anchor])[:3, 3]) | held_up
+        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
     colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
@@ -500,9 +498,7 @@ def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: flo
     dumbbell's bar does not make the space under it a column of the object."""
     from scipy import ndimage
 
-    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    basis = np.stack([a, np.cross(up, a)], axis=1)
+    basis = horizontal_basis(up).T
     uv_seen, uv = seen @ basis, points @ basis.astype(points.dtype)
     lo = uv_seen.min(axis=0) - 2 * voxel
     cells = np.floor((uv_seen - lo) / voxel).astype(np.int64)

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.errors import require
+from ovow.recon.geometry import horizontal_basis
 from ovow.scene import Ground, Instance, Mesh, Motion
 from ovow.solids import intersection
 
@@ -121,9 +122,7 @@ def sphere_directions(n: int) -> np.ndarray:
 
 def horizontal_directions(n: int, up: np.ndarray) -> np.ndarray:
     """(n, 3) unit directions across ``up`` over half a turn."""
-    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
+    e1, e2 = horizontal_basis(up)
     a = np.pi * (np.arange(n) + 0.5) / n
     return np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2
 
