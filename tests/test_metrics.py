@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ovow.bench.boxes import aabb_as_box, aabb_union_iou, box_union_iou, gravity_frame
 from ovow.bench.metrics import BenchError, MetricsConfig, eval_frames, evaluate, in_camera0
-from ovow.bench.shapes import Solid, solid_iou, symmetry_axis
+from ovow.bench.shapes import Solid, solid_iou, symmetry_axis, symmetry_rotations
 from ovow.scene import Camera, Ground, Instance, Mesh, Scene, make_pose
 from ovow.synth.toy import look_at, toy_scene
 
@@ -188,15 +188,51 @@ def test_rotationally_symmetric_objects_are_left_out_of_rotation_error():
     assert abs(symmetry_axis(cyl.vertices, cyl.faces) @ [0, 0, 1]) == pytest.approx(1.0, abs=1e-3)
     assert symmetry_axis(box.vertices, box.faces) is None
     # a spinning can: a reconstruction cannot see the spin, its rotation error is not scored
-    spin = np.stack([make_pose(Rotation.from_euler("z", 20 * t, degrees=True).as_matrix(), [0, 0, 0.05])
+    spin = np.stack([make_pose(Rotation.from_euler("z", 10 * t, degrees=True).as_matrix(), [0, 0, 0.05])
                      for t in range(T_FRAMES)])
     can = Instance("can_0", "rigid", Mesh(cyl.vertices, cyl.faces), spin)
     gt = Scene((can,), _camera(T_FRAMES))
     still = dataclasses.replace(can, poses=np.repeat(spin[:1], T_FRAMES, axis=0))
     assert math.isnan(evaluate(gt, gt.with_instances([still]))["rot_err_deg"])
-    # declared not symmetric in the ground truth's metadata: scored, 20 deg per frame
+    # declared not symmetric in the ground truth's metadata: scored, 10 deg per frame (under the
+    # 32-gon's quarter turn, its nearest discrete symmetry)
     declared = evaluate(gt.with_meta(symmetric=[]), gt.with_instances([still]))
-    assert declared["rot_err_deg"] == pytest.approx(np.mean(20.0 * np.arange(T_FRAMES)), abs=1e-6)
+    assert declared["rot_err_deg"] == pytest.approx(np.mean(10.0 * np.arange(T_FRAMES)), abs=1e-6)
+
+
+def test_discrete_symmetries_of_boxes_and_an_l_bracket():
+    import trimesh
+
+    R = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()  # not aligned with the axes
+    counts = {}
+    for name, extents in (("box", [0.05, 0.1, 0.2]), ("square", [0.06, 0.06, 0.2]), ("cube", [0.1, 0.1, 0.1])):
+        mesh = trimesh.creation.box(extents)
+        counts[name] = len(symmetry_rotations(mesh.vertices @ R.T + 0.3, mesh.faces))
+    bracket = trimesh.util.concatenate([trimesh.creation.box([0.1, 0.03, 0.005]),
+                                        trimesh.creation.box([0.005, 0.03, 0.06], transform=make_pose(t=[0.05, 0, 0.03]))])
+    bracket = trimesh.boolean.union([bracket.split()[0], bracket.split()[1]], engine="manifold")
+    counts["bracket"] = len(symmetry_rotations(bracket.vertices, bracket.faces))
+    assert counts == {"box": 4, "square": 8, "cube": 24, "bracket": 1}
+    S = symmetry_rotations(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.05, 0.1, 0.2])))
+    assert np.allclose(S[0], np.eye(3))
+    assert all(abs(np.linalg.det(r) - 1.0) < 1e-9 for r in S)
+
+
+def test_a_box_turned_by_a_half_turn_it_does_not_show_is_not_wrong():
+    import trimesh
+
+    box = trimesh.creation.box([0.06, 0.1, 0.04])
+    poses = np.repeat(make_pose(t=[0.0, 0.0, 0.02])[None], T_FRAMES, axis=0)
+    poses[:, 0, 3] = np.linspace(0.0, 0.05, T_FRAMES)
+    inst = Instance("box_0", "rigid", Mesh(box.vertices, box.faces), poses)
+    gt = Scene((inst,), _camera(T_FRAMES))
+    half = make_pose(Rotation.from_euler("z", 180, degrees=True).as_matrix())
+    ten = make_pose(Rotation.from_euler("z", 10, degrees=True).as_matrix())
+    for turn, expected in ((half, 0.0), (half @ ten, 10.0), (ten, 10.0)):
+        flipped = poses.copy()
+        flipped[1:] = poses[1:] @ turn  # the track flips (and turns) after frame 0
+        m = evaluate(gt, gt.with_instances([dataclasses.replace(inst, poses=flipped)]))
+        assert m["rot_err_deg"] == pytest.approx(expected, abs=1e-4)
 
 
 def _breathing_box() -> Instance:

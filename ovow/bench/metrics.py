@@ -20,7 +20,9 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
   count 0, like Object-IoU) between surface samples of matched objects.
 - ``rot_err_deg``: for rigid ground-truth objects, per frame, the geodesic angle between
   the predicted and true rotation *since frame 0* (``R(t) R(0)^T``), so it does not
-  depend on the canonical frame a reconstructed mesh was built in; objects with a
+  depend on the canonical frame a reconstructed mesh was built in, and the smallest over the
+  true mesh's discrete symmetries (:func:`ovow.bench.shapes.symmetry_rotations`: a box
+  turned by a half turn is not wrong); objects with a
   continuous rotational symmetry are left out (:func:`ovow.bench.shapes.symmetry_axis`,
   or ``gt.meta["symmetric"]``, a list of labels). ``trans_err_cm``: per frame, the
   distance between the predicted and true mesh centroids. Per object the median over
@@ -58,7 +60,15 @@ from ovow.bench.boxes import (
     oriented_box,
     transform_box,
 )
-from ovow.bench.shapes import Solid, SurfaceSamples, chamfer_fscore, nearest_surface_distance, solid_iou, symmetry_axis
+from ovow.bench.shapes import (
+    Solid,
+    SurfaceSamples,
+    chamfer_fscore,
+    nearest_surface_distance,
+    solid_iou,
+    symmetry_axis,
+    symmetry_rotations,
+)
 from ovow.errors import OvowError
 from ovow.scene import Ground, Instance, Motion, Scene, invert_se3, rotation_angle_deg
 
@@ -351,9 +361,12 @@ def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig, rows: dict
     for i, j in rigid:
         g, p = gts[i], preds[j]
         if g.inst.label not in symmetric:
-            Rg = g.inst.poses[:, :3, :3] @ g.inst.poses[0, :3, :3].T
+            # every pose the true mesh looks the same in is as true as the one it was posed in
+            G = g.inst.poses[:, :3, :3]
+            S = symmetry_rotations(g.inst.mesh.vertices, g.inst.mesh.faces, tol=config.symmetry_tol)
+            Rg = np.einsum("tij,sjk,kl->stil", G, S, G[0].T)  # (S, T, 3, 3)
             Rp = p.inst.poses[:, :3, :3] @ p.inst.poses[0, :3, :3].T
-            rot.append(np.median(rotation_angle_deg(Rp @ np.swapaxes(Rg, -1, -2))))
+            rot.append(np.median(rotation_angle_deg(Rp[None] @ np.swapaxes(Rg, -1, -2)).min(axis=0)))
             rows[i]["rot_err_deg"] = float(rot[-1])
         trans.append(np.median([np.linalg.norm(p.centroid(t) - g.centroid(t)) for t in range(T)]))
         rows[i]["trans_err_cm"] = float(trans[-1] * 100.0)

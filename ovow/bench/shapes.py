@@ -1,4 +1,4 @@
-"""Per-object geometry comparisons: volumetric IoU, Chamfer-L2 / F-score, rotational symmetry.
+"""Per-object geometry comparisons: volumetric IoU, Chamfer-L2 / F-score, rotational symmetries.
 
 Meshes are compared in their object frames, moved by 4 x 4 poses into one common frame
 (the camera frame of frame 0, see :mod:`ovow.bench.metrics`). Inside/outside tests use
@@ -190,3 +190,42 @@ def symmetry_axis(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.01,
         if worst <= tol * diag:
             return axis / np.linalg.norm(axis)
     return None
+
+
+def symmetry_rotations(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.01, n: int = 1000) -> np.ndarray:
+    """(k, 3, 3) rotations (object frame, about the centroid) that map the mesh onto itself, identity first.
+
+    The discrete symmetries a pose metric must not count as error: a box turned by a half turn
+    about any of its axes looks the same (BOP's symmetry-aware pose errors do the same). The
+    candidates are the 24 rotations that take the principal axes of inertia onto themselves
+    (up to sign); where two moments are equal those axes are arbitrary, so the oriented
+    bounding box's axes are used instead (a square prism's quarter turns). A candidate is kept
+    under the test of :func:`symmetry_axis`. Continuous symmetries are that function's job.
+    """
+    import itertools
+
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    moments = np.sort(np.asarray(mesh.principal_inertia_components, np.float64))
+    scale = max(float(np.abs(moments).max()), 1e-18)
+    if np.diff(moments).min() <= 0.02 * scale:
+        axes = np.asarray(mesh.bounding_box_oriented.primitive.transform, np.float64)[:3, :3].T
+    else:
+        axes = np.asarray(mesh.principal_inertia_vectors, np.float64)
+    center = np.asarray(mesh.center_mass if mesh.is_volume else mesh.centroid, np.float64)
+    samples = SurfaceSamples.build(vertices, faces, n=n, seed=1).points(vertices) - center
+    limit = tol * float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    found = [np.eye(3)]
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            P = np.zeros((3, 3))
+            P[list(perm), range(3)] = signs  # principal axis k goes to signs[k] * axis perm[k]
+            if np.linalg.det(P) < 0 or np.allclose(P, np.eye(3)):
+                continue
+            R = axes.T @ P @ axes  # in the object frame (rows of ``axes`` are the principal axes)
+            moved = Rotation.from_matrix(R).apply(samples) + center
+            if np.percentile(nearest_surface_distance(vertices, faces, moved), 95) <= limit:
+                found.append(R)
+    return np.stack(found)

@@ -63,6 +63,7 @@ class TrackConfig:
     corr_fine: float = 0.008  #: ICP correspondence distance, second pass; fitness and rmse are measured with it
     icp_iterations: int = 20  #: most iterations per ICP pass
     icp_relative: float = 1e-4  #: an ICP pass stops when fitness and rmse change by less than this (relative)
+    max_fitness_drop: float = 0.2  #: a fine ICP pass that loses more than this fitness diverged and is undone
     render_passes: int = 1  #: centroid + point-to-plane passes against the model rendered at the current pose (then the outline refinement)
     degenerate_ratio: float = 0.05  #: a direction is blind to point-to-plane ICP below this share of normal support
     min_fitness: float = 0.6  #: below this fraction of explained observed points, re-register globally
@@ -418,9 +419,13 @@ class _Registrar:
                 target = self._rendered(T_cam, obs)
                 if len(target.points) < cfg.min_observed:
                     break
-                cam_to_obj = reg.registration_icp(src, target, cfg.corr_fine, invert_se3(T_cam), plane, crit
-                                                  ).transformation
-                T_cam = invert_se3(np.asarray(cam_to_obj))
+                start = reg.evaluate_registration(src, target, cfg.corr_fine, invert_se3(T_cam)).fitness
+                fine = reg.registration_icp(src, target, cfg.corr_fine, invert_se3(T_cam), plane, crit)
+                # a target of one plane leaves point-to-plane ICP three free motions, and noise can
+                # walk it along them, a centimetre per iteration, until nothing pairs up (the demo's
+                # box walked 7 m, then re-registered half a turn off): such a pass is undone
+                if fine.fitness >= start - cfg.max_fitness_drop:
+                    T_cam = invert_se3(np.asarray(fine.transformation))
                 pts = transform(np.asarray(target.points), T_cam)
                 nrm = np.asarray(target.normals) @ T_cam[:3, :3].T
                 # what ICP did along motions it cannot see is noise: keep the prediction there
