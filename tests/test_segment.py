@@ -244,9 +244,29 @@ def test_flat_plate_on_the_table_is_found():
     truth = seq[0].mask
     assert len(tracks) == 2, [t.label for t in tracks]
     assert max(_iou(tr.masks[0], truth == 1) for tr in tracks) > 0.7
-    # the same plate in the table's own colour is the table
+    # the same plate in the table's own colour: clean depth shows its 5 mm step ...
     seq, camera = _film([plate, can], [[150, 140, 120], [40, 40, 200]])
-    assert len(segment(_without_masks(seq), camera)) == 1
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 2, [t.label for t in tracks]
+    assert max(_iou(tr.masks[0], truth == 1) for tr in tracks) > 0.7
+    # ... a sensor's 1.5 mm of depth noise hides it: then it is the table
+    rng = np.random.default_rng(0)
+    depth = np.array([f.depth for f in seq])
+    noisy = ArraySequence(np.array([f.color for f in seq]), depth + (depth > 0) * rng.normal(0, 0.0015, depth.shape),
+                          K=seq.K)
+    assert len(segment(noisy, camera)) == 1
+
+
+def test_l_bracket_in_the_table_colour_is_one_object_with_its_flat_leg():
+    # the demo's bracket: a 5 mm plate on the table (under tau_plane) and a leg standing at one end
+    flat = trimesh.creation.box([0.1, 0.04, 0.005], transform=make_pose(t=[0.0, 0.0, 0.0025]))
+    leg = trimesh.creation.box([0.005, 0.04, 0.05], transform=make_pose(t=[0.0475, 0.0, 0.025]))
+    bracket = trimesh.boolean.union([flat, leg], engine="manifold")
+    seq, camera = _film([(Mesh(bracket.vertices, bracket.faces), _still(make_pose(t=[-0.02, 0.0, 0.0])))],
+                        [[160, 150, 130]], size=256)
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 1, [t.label for t in tracks]
+    assert _iou(tracks[0].masks[0], seq[0].mask == 1) > 0.8
 
 
 def test_object_cut_in_two_by_an_occluder_is_one_instance():

@@ -312,8 +312,14 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     inside = np.zeros(out.shape, bool)
     for _, sl, hull in hulls:
         inside[sl] |= hull
-    flat = [p for p in _flat_objects(on_support & (height > cfg.flat_min_height) & (out == 0) & rare, height,
-                                     min_pixels, cfg, ndimage) if inside[p].mean() < 0.5]
+    # ... and so is a level piece clear of the table's depth noise with a step at its border, whatever its colour
+    # (robust std of the support's heights; a noisy sensor's is too large for a 5 mm plate, which then needs colour)
+    sup = height[on_support]
+    noise = 1.4826 * float(np.median(np.abs(sup - np.median(sup)))) if len(sup) else np.inf
+    clear = height > max(cfg.flat_min_height, cfg.flat_noise_sigmas * noise)
+    candidates = on_support & (height > cfg.flat_min_height) & (out == 0) & (rare | clear)
+    flat = [p for p in _flat_objects(candidates, height, rare, on_support & ~candidates, min_pixels, cfg, ndimage)
+            if inside[p].mean() < 0.5]
     for n, piece in enumerate(flat, n_low + 1):
         low[piece] = n
     ring = np.ones((2 * k + 3,) * 2, bool)
@@ -417,17 +423,20 @@ def _rare_colour(lab: np.ndarray, common: np.ndarray, cfg: SegmentConfig) -> np.
     return rare
 
 
-def _flat_objects(candidates: np.ndarray, height: np.ndarray, min_pixels: int, cfg: SegmentConfig, ndimage
-                  ) -> list[np.ndarray]:
+def _flat_objects(candidates: np.ndarray, height: np.ndarray, rare: np.ndarray, table: np.ndarray, min_pixels: int,
+                  cfg: SegmentConfig, ndimage) -> list[np.ndarray]:
     """Masks of flat objects lying on the support (a plate thinner than tau_plane, taken for the table).
 
-    ``candidates``: pixels on the support, a little above it, of a colour rare on it.
+    ``candidates``: pixels on the support, a little above it, of a colour rare on it (``rare``)
+    or clear of its depth noise; ``table``: the support's other pixels.
 
-    Height alone cannot tell a 5 mm plate from the table; its colour can: pixels a little
-    above the support (``flat_min_height``) whose colour is rare on the visible support,
-    connected, not specks and level (``flat_max_spread``), are an object lying on it. An
-    object's foot (its wall sloping up from the table) and a shadow on a real table under a
+    Under a noisy depth, height alone cannot tell a 5 mm plate from the table; its colour can:
+    pixels a little above the support (``flat_min_height``) whose colour is rare on the visible
+    support, connected, not specks and level (``flat_max_spread``), are an object lying on it.
+    An object's foot (its wall sloping up from the table) and a shadow on a real table under a
     noisy depth are not level; the table seen through a hole (a torus) has the table's colours.
+    Under a clean depth a piece of the table's colours counts too when the table around it is
+    lower (``flat_step_share`` of its height): a step, not a support plane fitted a little off.
     """
     if not candidates.any():
         return []
@@ -439,8 +448,13 @@ def _flat_objects(candidates: np.ndarray, height: np.ndarray, min_pixels: int, c
             continue
         piece = pieces == i
         lo, hi = np.percentile(height[piece], [10, 90])
-        if hi - lo < cfg.flat_max_spread:
-            out.append(piece)
+        if hi - lo >= cfg.flat_max_spread:
+            continue
+        if rare[piece].mean() < 0.5:
+            ring = ndimage.binary_dilation(piece, iterations=2) & ~piece & table
+            if not ring.any() or np.median(height[ring]) > cfg.flat_step_share * np.median(height[piece]):
+                continue
+        out.append(piece)
     return out
 
 

@@ -16,8 +16,9 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
    support (the blurred feet of objects standing close); a component's colour regions
    of distinct colours meeting at a concave seam are split apart (touching objects at the
    same depth); parts of one object seen apart are joined again (a tray's rim, two pieces of
-   one colour cut apart by an object in front of them); a level piece of a colour rare on
-   the table, too thin to rise above ``tau_plane``, is a flat object; what does not stand
+   one colour cut apart by an object in front of them); a level piece too thin to rise above
+   ``tau_plane``, of a colour rare on the table or standing clear of the table's depth noise
+   with a step at its border, is a flat object (or the flat leg of the object it touches, of its colour); what does not stand
    on the table (in 3D and in the image) is dropped.
 4. **Tracking**: components are matched to the instances of the previous frames by 3D
    overlap after a constant-velocity prediction, with the Hungarian method
@@ -84,6 +85,10 @@ class SegmentConfig:
     flat_min_height: float = 0.002  #: m: a flat object (a 5 mm plate) within tau_plane of the support rises at least this
     flat_rare_share: float = 0.1  #: ... and a colour this rare on the visible support, relative to its main colour
     flat_max_spread: float = 0.002  #: m: ... and is level: its 10-90 % heights differ less (a foot slopes up)
+    flat_noise_sigmas: float = 8.0  #: ... or, whatever its colour, rises this many times the support's depth noise
+    #: (robust std of its heights in the frame) above it, with a step at its border: a white bracket's leg on a light
+    #: table under clean depth (a noisy sensor leaves this to colour)
+    flat_step_share: float = 0.5  #: ... a step: the support just around it lies lower than this share of its height
     flat_colour_bin: float = 20.0  #: CIELAB (weighted as colours are compared) bin size of the support's colour histogram
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
