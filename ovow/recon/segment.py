@@ -99,6 +99,8 @@ class SegmentConfig:
     colour_crease_deg: float = 10.0  #: a colour seam splits only where the surface bends concavely this much
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
+    piece_cover: float = 0.5  #: a matched component lying on a track (share >= this) but covering less of its predicted
+    #: points than this share is a piece of it: the track keeps its velocity and its points
     match_distance: float = 0.05  #: m, centroid distance that still continues a track without overlap
     max_gap: int = 10  #: frames an instance may go unseen and still be continued
     handover: int = 2  #: frames a broken track and its continuation may overlap (seen in pieces meanwhile)
@@ -351,8 +353,17 @@ class _Tracker:
             if i in matched:
                 j = matched[i]
                 dt = max(t - self.last[j], 1)
-                self.velocity[j] = (cp.mean(0) - self.points[j].mean(0)) / dt
-                self.points[j], self.last[j] = cp, t
+                if near_t[i, j] < cfg.piece_cover <= near_c[i, j]:
+                    # only a piece of the instance is seen (a tray's rim without its floor): its centroid
+                    # moved with what is hidden, not with the object, so the velocity stays, and the
+                    # instance keeps its predicted points beside the piece (the whole tray seen again
+                    # next frame would otherwise not overlap the piece enough and start a new instance)
+                    pred = self.points[j] + self.velocity[j] * dt
+                    self.points[j] = self._sub(np.concatenate([pred, cp]))
+                else:
+                    self.velocity[j] = (cp.mean(0) - self.points[j].mean(0)) / dt
+                    self.points[j] = cp
+                self.last[j] = t
                 self.frames[j][t] = mask
                 self.centroids[j][t] = cp.mean(0)
                 self._record(j, t, mask, cp, lab)
