@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from ovow import Instance, Mesh
-from ovow.export.collision import collision_report, scene_hulls
+from ovow.export.collision import HullSet, collision_report, scene_hulls
 from ovow.export.hullfit import HullFitConfig, clip_hull, fit_hulls, rest_frames, separating_plane
 from ovow.physics.verify import verify
 from ovow.scene import Scene, edges_watertight, make_pose
@@ -142,3 +142,49 @@ def test_fitted_hulls_remove_the_initial_penetration_in_verify():
     after = verify(scene, collision="hull", cache_dir=False)
     assert max(o.penetration for o in before.objects) > 0.01 and not before.valid
     assert max(o.penetration for o in after.objects) < 1e-3 and after.valid, after.table()
+
+
+def _notched_block_and_sponge(sponge_shift: float):
+    """A 20 x 10 x 10 cm static block with a 6 cm wide, 4 cm deep notch in its top, and a soft
+    cube filling the notch (raised by ``sponge_shift``): the block's one convex hull spans the notch."""
+    block = trimesh.creation.box((0.2, 0.1, 0.1))
+    notch = trimesh.creation.box((0.06, 0.12, 0.04 + 1e-3), transform=trimesh.transformations.translation_matrix([0, 0, 0.03 + 5e-4]))
+    dented = block.difference(notch)
+    assert dented.is_watertight
+    solid = Instance("wood_block_0", "static", Mesh(dented.vertices, dented.faces), make_pose(t=[0, 0, 0.05])[None].repeat(3, 0))
+    cube = trimesh.creation.box((0.06, 0.1, 0.04)).subdivide().subdivide()
+    lift = np.array([0.0, 0.0, 0.05 + 0.03 + sponge_shift])
+    soft = Instance(
+        "foam_sponge_0", "deformable", Mesh(cube.vertices, cube.faces), make_pose(t=lift)[None].repeat(3, 0),
+        vertices=np.asarray(cube.vertices)[None].repeat(3, 0),
+    )
+    hulls = {"wood_block_0": HullSet(((dented.convex_hull.vertices, dented.convex_hull.faces),), "convex_hull", 0.0)}
+    return _scene(solid, soft), hulls, soft.world_vertices(0)
+
+
+def _deepest(hulls, points: np.ndarray, pose: np.ndarray) -> float:
+    """How deep (m) the deepest of ``points`` (world) lies inside any of ``hulls`` placed at ``pose``."""
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    depths = []
+    for v, f in hulls:
+        normals = trimesh.Trimesh(v, f).face_normals
+        offsets = np.einsum("ij,ij->i", normals, v[f[:, 0]])
+        depths.append((offsets[None] - local @ normals.T).min(axis=1).max())  # > 0: inside this hull
+    return float(max(depths))
+
+
+def test_a_hull_spanning_a_dent_is_clipped_off_the_deformable_in_it():
+    scene, hulls, sponge = _notched_block_and_sponge(0.0)
+    pose = scene.instances[0].poses[0]
+    assert _deepest(hulls["wood_block_0"].hulls, sponge, pose) > 0.03  # the hull holds the sponge 4 cm deep
+    fitted = fit_hulls(scene, hulls)["wood_block_0"]
+    assert fitted.clipped_by == ("foam_sponge_0",)
+    assert _deepest(fitted.hulls, sponge, pose) <= HullFitConfig().min_depth
+    # of the planes that free the sponge, the top face pushed down to the notch's floor moves least
+    (v, f), = fitted.hulls
+    assert trimesh.Trimesh(v, f).volume == pytest.approx(0.2 * 0.1 * 0.06, rel=1e-6)
+
+
+def test_a_deformable_sunk_into_the_mesh_itself_is_left_for_verify():
+    scene, hulls, _ = _notched_block_and_sponge(-0.02)  # 2 cm into the notch's floor: the meshes overlap
+    assert fit_hulls(scene, hulls)["wood_block_0"] is hulls["wood_block_0"]

@@ -18,6 +18,16 @@ static-static (at their one pose) and any object with a mover at the first frame
 exported model's default state, where ``ovow verify`` starts at rest) and at the frames
 where both are at rest (a simulation started from those keyframes).
 
+A deformable is simulated through its own surface (a flex), which does not give way at
+the start: the hulls of a solid are fitted to it alone. The overlap stage cut the solid's
+mesh by the deformable (:func:`ovow.recon.overlap.cut_by_deformables`), which leaves a dent
+where the soft body bulges into it, and a convex hull spans the dent: deformable seed 8's
+wall had hulls 5-7 mm into its sponge over the whole contact, though its mesh only touched
+it, and the flex sprang out and tipped the wall 8-25 deg. Each hull holding points of the
+deformable's first-frame surface deeper than ``min_depth`` is clipped by the plane, among its
+own faces pushed inwards, that frees them with the least depth (:func:`clip_off_points`),
+unless the two meshes themselves overlap (a real interpenetration, as between solids).
+
 Fitting is cheap (milliseconds per pair) and depends on the poses, so it runs on every
 call and is not cached; the cached decomposition stays a function of the mesh alone.
 """
@@ -124,6 +134,32 @@ def clip_hull(v: np.ndarray, f: np.ndarray, normal: np.ndarray, offset: float) -
     return _convex_hull(np.concatenate([v[keep], crossing]))
 
 
+def clip_off_points(v: np.ndarray, f: np.ndarray, points: np.ndarray, min_depth: float
+                    ) -> tuple[np.ndarray, np.ndarray] | None | bool:
+    """The convex hull (v, f) clipped so that no point of ``points`` lies deeper than ``min_depth`` in it.
+
+    Of the hull's face planes, the one that frees every such point when pushed inwards by the
+    least is pushed to the shallowest of them (a hull spanning a dent loses the slab over it).
+    Returns the clipped hull, None when nothing is left, or False when no point was inside.
+    """
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    ok = length > 1e-12
+    n, d = n[ok] / length[ok, None], np.einsum("ij,ij->i", n[ok] / length[ok, None], tri[ok, 0])
+    lo, hi = v.min(0) - min_depth, v.max(0) + min_depth
+    near = points[((points >= lo) & (points <= hi)).all(axis=1)]
+    if not len(near):
+        return False
+    depth = d[None, :] - near @ n.T  # (P, F) distance inside each face plane; all > 0 inside the hull
+    inside = near[depth.min(axis=1) > min_depth]
+    if not len(inside):
+        return False
+    push = (d[None, :] - inside @ n.T).max(axis=0)  # how far face k must move in to free them all
+    k = int(np.argmin(push))
+    return clip_hull(v, f, n[k], d[k] - push[k])
+
+
 def rest_frames(poses: np.ndarray, config: HullFitConfig) -> np.ndarray:
     """(T,) bool: frames at which an object with these poses (T, 4, 4) is at rest."""
     T = len(poses)
@@ -169,7 +205,8 @@ def fit_hulls(scene: Scene, hulls: dict, config: HullFitConfig | None = None) ->
     Returns
     -------
     A new dict; a fitted :class:`HullSet` lists in ``clipped_by`` the labels it was fitted against.
-    Deformables are left as they are (a flex collides through its own surface).
+    Deformables are left as they are (a flex collides through its own surface); the hulls of the
+    others are clipped off a deformable's surface at the first frame.
     """
     from ovow.export.collision import _hull_volume
 
@@ -186,6 +223,13 @@ def fit_hulls(scene: Scene, hulls: dict, config: HullFitConfig | None = None) ->
                     continue  # a real interpenetration, not a hull's: left for verify to report
                 for label in _fit_pair(a, b, t, current, config):
                     clipped[label].add(b.label if label == a.label else a.label)
+    for soft in (inst for inst in scene.instances if inst.motion == Motion.DEFORMABLE):
+        surface = soft.world_vertices(0)
+        for a in rigid:
+            if _meshes_overlap(a, soft, 0, config.max_shared):
+                continue  # the soft body is really inside the solid: left for verify to report
+            if _clip_off_deformable(a, surface, current, config):
+                clipped[a.label].add(soft.label)
     out = dict(hulls)
     for inst in rigid:
         if not clipped[inst.label]:
@@ -231,4 +275,19 @@ def _fit_pair(a, b, t: int, current: dict, config: HullFitConfig) -> set[str]:
             current[a.label][i] = clip_hull(*ha, na, offset - normal @ pa[:3, 3])
             current[b.label][j] = clip_hull(*hb, -nb, -(offset - normal @ pb[:3, 3]))
             changed |= {a.label, b.label}
+    return changed
+
+
+def _clip_off_deformable(a, surface: np.ndarray, current: dict, config: HullFitConfig) -> bool:
+    """Clip the hulls of ``a`` at the first frame off a deformable's surface points (world); whether any changed."""
+    pose = a.poses[0]
+    local = (surface - pose[:3, 3]) @ pose[:3, :3]  # the points in a's frame
+    changed = False
+    for i, h in enumerate(current[a.label]):
+        if h is None:
+            continue
+        out = clip_off_points(*h, local, config.min_depth)
+        if out is not False:
+            current[a.label][i] = out
+            changed = True
     return changed
