@@ -297,3 +297,60 @@ def test_table_seen_through_a_torus_is_not_its_floor():
     # at 128 px the hole's rim pixels, at the torus's depth, still join it; its middle does not
     hole = ndimage.binary_fill_holes(truth) & ~truth
     assert hole.sum() > 50 and (tracks[0].masks[0] & hole).sum() < 0.7 * hole.sum()
+
+
+def _column(parts, centre_xy=(0.0, 0.0), radius=0.035):
+    """Cylinders of one radius stacked flush: [(height, rgb), ...] from the bottom up."""
+    objects, colours, z = [], [], 0.0
+    for height, rgb in parts:
+        mesh = Mesh.from_trimesh(trimesh.creation.cylinder(radius=radius, height=height, sections=48))
+        objects.append((mesh, _still(make_pose(t=[*centre_xy, z + height / 2]))))
+        colours.append(rgb)
+        z += height
+    return objects, colours
+
+
+def test_tube_standing_flush_on_a_can_of_another_lightness_is_its_own_instance():
+    # no crease where they meet and colours only colour_edge_delta apart (brown on light grey): a level seam
+    # with one colour above it and the other below is an object standing on another
+    objects, colours = _column([(0.06, [190, 190, 185]), (0.07, [110, 65, 35])])
+    seq, camera = _film(objects, colours, size=256)
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 2, [t.label for t in tracks]
+    truth = seq[0].mask
+    ious = [max(_iou(tr.masks[0], truth == i) for tr in tracks) for i in (1, 2)]
+    assert ious[0] > 0.75 and ious[1] > 0.9, ious  # the lower can's edge pixels by the tube's foot go either way
+
+
+def test_can_with_a_label_band_is_one_instance():
+    # a band of another colour round an object has the object's colour above and below it: not stacked objects
+    objects, colours = _column([(0.04, [180, 40, 40]), (0.05, [230, 230, 225]), (0.04, [180, 40, 40])])
+    seq, camera = _film(objects, colours, size=256)
+    tracks = segment(_without_masks(seq), camera)
+    assert len(tracks) == 1, [t.label for t in tracks]
+    assert _iou(tracks[0].masks[0], (seq[0].mask >= 1) & (seq[0].mask <= 3)) > 0.85
+
+
+def test_a_component_covering_two_tracks_of_two_colours_is_split_between_them():
+    # two touching objects seen apart in frames 0-1, then as one component (their seam missed in that frame)
+    from ovow.recon.segment import _Tracker
+
+    h, w = 20, 40
+    yy, xx = np.mgrid[0:h, 0:w]
+    world = np.stack([xx * 0.004, yy * 0.004, np.full((h, w), 0.05)], axis=-1)
+    lab = np.where((xx < 20)[..., None], [60.0, 50.0, 30.0], [70.0, -40.0, -20.0])
+    apart = np.where(xx < 20, 1, 2).astype(np.int32)
+    tr = _Tracker(SegmentConfig())
+    for t, labels in enumerate([apart, apart, np.ones((h, w), np.int32), apart]):
+        tr.update(t, labels, world, lab)
+    tracks = tr.merged()
+    assert len(tracks) == 2
+    for frames in tracks:
+        assert sorted(frames) == [0, 1, 2, 3]
+        assert (frames[2] == frames[0]).all()  # the merged frame's pixels went back to their own objects
+    # one object of one colour seen in two pieces, then whole, is not split
+    lab_one = np.broadcast_to([60.0, 50.0, 30.0], (h, w, 3))
+    tr = _Tracker(SegmentConfig())
+    for t, labels in enumerate([apart, apart, np.ones((h, w), np.int32)]):
+        tr.update(t, labels, world, lab_one)
+    assert any(frames[2].all() for frames in tr.frames)

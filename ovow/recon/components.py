@@ -226,13 +226,54 @@ class _Joined:
         self.parent[self.root(part)] = self.root(host)
 
 
-def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, cfg: SegmentConfig, ndimage
-                     ) -> list[np.ndarray]:
+def _stacked(masks: list[np.ndarray], means: list[np.ndarray], regions: np.ndarray, i: int, j: int,
+             height: np.ndarray, cfg: SegmentConfig, ndimage) -> bool:
+    """Whether colour regions ``i`` and ``j`` are an object standing flush on another of another colour.
+
+    They meet at a level seam (its heights above the support spread less than
+    ``stack_seam_spread``) with one region above it, rising at least ``stack_rise`` over it (not a
+    box's lit top face over its side) and resting on the other along ``stack_contact`` of its
+    bottom outline, and the other below (all but ``stack_outliers`` of their pixels). A band of one colour round an object of another (a label) has the object's colour
+    on its other side too: an upper region touching a region of the lower one's colour above
+    the seam, or a lower one touching one of the upper's colour below it, is a band.
+    """
+    a, b = masks[i], masks[j]
+    seam = (ndimage.binary_dilation(b) & a) | (ndimage.binary_dilation(a) & b)
+    if seam.sum() < cfg.crease_min_length:
+        return False
+    lo, mid, hi = np.percentile(height[seam], [10, 50, 90])
+    tol = cfg.stack_seam_spread
+    if hi - lo > tol:
+        return False
+    upper, lower = (i, j) if np.median(height[a]) > np.median(height[b]) else (j, i)
+    up, down = height[masks[upper]], height[masks[lower]]
+    if np.percentile(up, 90) - mid < cfg.stack_rise:
+        return False
+    if (up < mid - tol).mean() > cfg.stack_outliers or (down > mid + tol).mean() > cfg.stack_outliers:
+        return False
+    # it rests on the lower one along most of its bottom outline (a drill's body overhangs its grip)
+    outline = masks[upper] & ~ndimage.binary_erosion(masks[upper])
+    bottom = outline & (height < mid + tol)
+    if (bottom & ndimage.binary_dilation(masks[lower], iterations=2)).sum() < cfg.stack_contact * bottom.sum():
+        return False
+
+    def band(k: int, other: int, side: float) -> bool:
+        """Whether region ``k`` touches a region of ``other``'s colour beyond the seam on ``side`` (+1 above, -1 below)."""
+        near = {int(x) - 1 for x in np.unique(regions[ndimage.binary_dilation(masks[k], iterations=2)]) if x}
+        return any(np.linalg.norm(means[m] - means[other]) < cfg.colour_edge_delta
+                   and side * (np.median(height[masks[m]]) - mid) > tol for m in near - {upper, lower})
+
+    return not (band(upper, lower, 1.0) or band(lower, upper, -1.0))
+
+
+def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, height: np.ndarray,
+                     cfg: SegmentConfig, ndimage) -> list[np.ndarray]:
     """One component mask split into objects: colour regions joined unless distinct and meeting at a concave seam.
 
     Regions of similar colour, or meeting at a flat or convex seam (a pattern, a label), are
     one object; two distinct colours meeting at a concave seam are two, and so are two
-    less distinct ones (``colour_edge_delta``) meeting at a depth edge.
+    less distinct ones (``colour_edge_delta``) meeting at a depth edge or one above the
+    other at a level seam (:func:`_stacked`: a tube standing flush on a box).
     """
     if comp.sum() < 2 * cfg.colour_min_region:
         return [comp]
@@ -241,12 +282,10 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
         return [comp]
     masks = [regions == i for i in range(1, n + 1)]
     means = [colour_of(lab[m]) for m in masks]
-    joined = _Joined(range(n))
+    joins, apart = [], []
     for i in range(n):
         grown = ndimage.binary_dilation(masks[i], iterations=2)
         for j in {int(x) - 1 for x in np.unique(regions[grown]) if x and x - 1 > i}:
-            if joined.root(i) == joined.root(j):
-                continue
             delta = np.linalg.norm(means[i] - means[j])
             bend = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
             if bend is None and delta >= cfg.colour_split_delta:
@@ -257,6 +296,14 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
             min_bend = cfg.colour_crease_deg * cfg.colour_split_delta / max(delta, 1e-6)
             if bend is not None and delta >= cfg.colour_split_delta and bend >= min_bend:
                 continue
+            if delta >= cfg.colour_edge_delta and _stacked(masks, means, regions, i, j, height, cfg, ndimage):
+                apart.append((i, j))  # nor may they be joined through their other neighbours
+                continue
+            joins.append((delta, i, j))
+    joined = _Joined(range(n))
+    for _, i, j in sorted(joins):  # the most alike first, so each object's own regions are one before any seam between two
+        ri, rj = joined.root(i), joined.root(j)
+        if ri != rj and not any({joined.root(x), joined.root(y)} == {ri, rj} for x, y in apart):
             joined.join(j, i)
     groups: dict[int, np.ndarray] = {}
     for i, m in enumerate(masks):
@@ -292,7 +339,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     boxes = ndimage.find_objects(core)
     for i in np.flatnonzero(~small):
         sl = _grow_box(boxes[i - 1], 3, obj.shape)
-        for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], cfg, ndimage):
+        for part in _split_by_colour(core[sl] == i, lab[sl], cam_pts[sl], normals[sl], height[sl], cfg, ndimage):
             n_out += 1
             out[sl][part] = n_out
     # pixels on cuts and small specks join the nearest component when depth agrees
@@ -578,8 +625,10 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
     for i in stats:
         # a smaller part of the host's colour, no higher (or as high as a rim: a tray's rim cut off from
         # its floor), that fills in the host's outline is part of it (a bowl's front wall cut off from
-        # its inside at the rim); a neighbour that sticks out is not
+        # its inside at the rim); a neighbour that sticks out is not, nor one wholly below the host's
+        # lowest points (what it stands on flush, split off by colour: _stacked)
         hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.rim_rise
+                 and stats[i][1] > stats[j][0] + cfg.stack_seam_spread
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
                  and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop]
         if hosts and root(i) != root(hosts[0]):

@@ -97,6 +97,11 @@ class SegmentConfig:
     colour_min_region: int = 30  #: px (working resolution): smaller colour regions join their surroundings
     colour_edge_delta: float = 20.0  #: CIELAB distance that splits two colour regions meeting at a depth edge
     colour_crease_deg: float = 10.0  #: a colour seam splits only where the surface bends concavely this much
+    stack_seam_spread: float = 0.012  #: m: two colours colour_edge_delta apart meeting at a level seam (10-90 % heights
+    #: within this), one above it and the other below, are an object standing flush on another
+    stack_rise: float = 0.02  #: m: ... if the upper one rises this much above the seam (a box's top face does not)
+    stack_outliers: float = 0.1  #: ... all but this share of each region's pixels on its side of the seam
+    stack_contact: float = 0.6  #: ... the upper one bordering the lower along this share of its outline below the seam
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
     piece_cover: float = 0.5  #: a matched component lying on a track (share >= this) but covering less of its predicted
@@ -315,26 +320,15 @@ class _Tracker:
         """Continue the tracks with frame ``t``'s components (``labels`` (h, w) ids, ``world`` (h, w, 3) m,
         ``lab`` (h, w, 3) CIELAB colour)."""
         from scipy.optimize import linear_sum_assignment
-        from scipy.spatial import cKDTree
 
         cfg = self.cfg
-        ids = [i for i in np.unique(labels) if i]
-        comps = [self._sub(world[labels == i]) for i in ids]
+        live = [j for j in range(len(self.points)) if t - self.last[j] <= cfg.max_gap]
+        ids, comps, near_c, near_t, dist = self._overlaps(t, labels, world, live)
+        split = self._split_merged(t, labels, world, ids, near_t, live)
+        if split is not None:
+            labels = split
+            ids, comps, near_c, near_t, dist = self._overlaps(t, labels, world, live)
         n_c, n_t = len(comps), len(self.points)
-        near_c = np.zeros((n_c, n_t))  # share of the component on the instance's predicted points
-        near_t = np.zeros((n_c, n_t))
-        dist = np.full((n_c, n_t), np.inf)
-        r = cfg.match_radius
-        live = [j for j in range(n_t) if t - self.last[j] <= cfg.max_gap]
-        for j in live:
-            pred = self.points[j] + self.velocity[j] * (t - self.last[j])
-            tree = cKDTree(pred)
-            for i, cp in enumerate(comps):
-                dist[i, j] = np.linalg.norm(cp.mean(0) - pred.mean(0))
-                if dist[i, j] > 0.5:
-                    continue  # far apart: skip the KD-tree queries
-                near_c[i, j] = (tree.query(cp, distance_upper_bound=r)[0] < r).mean()
-                near_t[i, j] = (cKDTree(cp).query(pred, distance_upper_bound=r)[0] < r).mean()
         overlap = np.maximum(near_c, near_t)
         matched: dict[int, int] = {}
         if n_c and live:
@@ -387,6 +381,70 @@ class _Tracker:
             self.samples.append({})
             self.colours.append([])
             self._record(len(self.frames) - 1, t, mask, cp, lab)
+
+    def _overlaps(self, t: int, labels: np.ndarray, world: np.ndarray, live: list[int]):
+        """Frame ``t``'s component ids and points, and per (component, live track): the share of the
+        component on the track's predicted points, the share of those the component covers, and the
+        distance between their centroids."""
+        from scipy.spatial import cKDTree
+
+        ids = [i for i in np.unique(labels) if i]
+        comps = [self._sub(world[labels == i]) for i in ids]
+        n_c, n_t = len(comps), len(self.points)
+        near_c = np.zeros((n_c, n_t))
+        near_t = np.zeros((n_c, n_t))
+        dist = np.full((n_c, n_t), np.inf)
+        r = self.cfg.match_radius
+        for j in live:
+            pred = self._predicted(j, t)
+            tree = cKDTree(pred)
+            for i, cp in enumerate(comps):
+                dist[i, j] = np.linalg.norm(cp.mean(0) - pred.mean(0))
+                if dist[i, j] > 0.5:
+                    continue  # far apart: skip the KD-tree queries
+                near_c[i, j] = (tree.query(cp, distance_upper_bound=r)[0] < r).mean()
+                near_t[i, j] = (cKDTree(cp).query(pred, distance_upper_bound=r)[0] < r).mean()
+        return ids, comps, near_c, near_t, dist
+
+    def _predicted(self, j: int, t: int) -> np.ndarray:
+        """Track ``j``'s points moved by its constant velocity to frame ``t``."""
+        return self.points[j] + self.velocity[j] * (t - self.last[j])
+
+    def _split_merged(self, t: int, labels: np.ndarray, world: np.ndarray, ids: list[int], near_t: np.ndarray,
+                      live: list[int]) -> np.ndarray | None:
+        """``labels`` with each component that covers two or more tracks seen just before split between them.
+
+        Two touching objects of different colours seen apart so far and as one component in
+        this frame (their seam not found in it) are still two: each pixel goes to the track
+        whose predicted points are nearest. Tracks of one colour are not split apart (the
+        pieces of one object, seen apart in some frames, are joined again later). None: no
+        component was split.
+        """
+        from scipy.spatial import cKDTree
+
+        cfg = self.cfg
+        recent = [j for j in live if t - self.last[j] <= cfg.handover]
+        out, changed = None, False
+        for i, lab_id in enumerate(ids):
+            covered = [j for j in recent if near_t[i, j] >= cfg.piece_cover]
+            if len(covered) < 2:
+                continue
+            colours = [self._colour([j]) for j in covered]
+            if min(np.linalg.norm(a - b) for k, a in enumerate(colours) for b in colours[k + 1:]) < cfg.colour_edge_delta:
+                continue
+            mask = labels == lab_id
+            nearest = np.full(int(mask.sum()), np.inf)
+            owner = np.zeros(len(nearest), np.int64)
+            for k, j in enumerate(covered):
+                d = cKDTree(self._predicted(j, t)).query(world[mask], k=1)[0]
+                owner[d < nearest] = k
+                nearest = np.minimum(nearest, d)
+            if out is None:
+                out = labels.copy()
+            top = int(out.max())
+            out[mask] = np.where(owner == 0, lab_id, top + owner)
+            changed = True
+        return out if changed else None
 
     def _colour(self, g: list[int]) -> np.ndarray:
         """(3,) comparison colour of tracks ``g`` (:func:`ovow.recon.components.colour_of`)."""
