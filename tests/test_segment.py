@@ -354,3 +354,28 @@ def test_a_component_covering_two_tracks_of_two_colours_is_split_between_them():
     for t, labels in enumerate([apart, apart, np.ones((h, w), np.int32)]):
         tr.update(t, labels, world, lab_one)
     assert any(frames[2].all() for frames in tr.frames)
+
+
+def test_distinct_colours_touching_at_a_few_pixels_are_not_joined():
+    # two colour regions meeting at a flat seam are one object (a print), unless the seam is only a few
+    # pixels long: a bottle's edge behind a can's rim says nothing about them being one
+    from scipy import ndimage
+
+    from ovow.recon.components import _split_by_colour
+
+    h, w = 40, 60
+    cfg = SegmentConfig()
+    points = np.zeros((h, w, 3))
+    points[..., 2] = 0.7
+    normals = np.zeros((h, w, 3))  # no normals: the seam's bend comes from its depth step (none here)
+    height = np.full((h, w), 0.05)
+    lab = np.zeros((h, w, 3), np.float32)
+    lab[:, :30] = [50, 60, 40]
+    lab[:, 30:] = [50, -40, -30]
+    whole = np.zeros((h, w), bool)
+    whole[5:35, 5:55] = True  # two colours side by side along a 30 px seam
+    assert len(_split_by_colour(whole, lab, points, normals, height, cfg, ndimage)) == 1
+    corner = np.zeros((h, w), bool)
+    corner[5:20, 10:30] = True  # ... or meeting at one corner: 2 px of seam
+    corner[19:35, 30:50] = True
+    assert len(_split_by_colour(corner, lab, points, normals, height, cfg, ndimage)) == 2

@@ -191,24 +191,26 @@ def _colour_regions(comp: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndima
 
 
 def _seam_bend(a: np.ndarray, b: np.ndarray, points: np.ndarray, normals: np.ndarray, min_step: float, ndimage
-               ) -> float | None:
-    """How the surface bends where masks ``a`` and ``b`` meet, in degrees: > 0 concave, <= 0 convex or flat.
+               ) -> tuple[float | None, int]:
+    """How the surface bends where masks ``a`` and ``b`` meet, in degrees (> 0 concave, <= 0 convex or
+    flat), and the seam's length in pixels (the shorter of its two sides).
 
     ``inf``: the seam is a depth edge (no normals along it, and one side more than ``min_step``
     metres behind the other: one surface in front of another); None: the masks do not meet.
     """
     side = [ndimage.binary_dilation(b, iterations=2) & a, ndimage.binary_dilation(a, iterations=2) & b]
-    if min(x.sum() for x in side) < 3:
-        return None
+    seam = int(min(x.sum() for x in side))
+    if seam < 3:
+        return None, seam
     has_normal = [x & (normals[..., 2] != 0) for x in side]
     if min(h.sum() / x.sum() for h, x in zip(has_normal, side)) < 0.3:
         # no normals: a depth edge if one side lies behind the other, else a sharp fold (a brick's studs)
         step = abs(np.median(points[side[0]][:, 2]) - np.median(points[side[1]][:, 2]))
-        return np.inf if step > min_step else 0.0
+        return (np.inf if step > min_step else 0.0), seam
     n = [normals[h].mean(axis=0) for h in has_normal]
     c = [points[h].mean(axis=0) for h in has_normal]
     bend = np.degrees(np.arccos(np.clip(n[0] @ n[1] / (np.linalg.norm(n[0]) * np.linalg.norm(n[1]) + 1e-12), -1, 1)))
-    return float(bend) if (n[1] - n[0]) @ (c[1] - c[0]) < 0 else -float(bend)
+    return (float(bend) if (n[1] - n[0]) @ (c[1] - c[0]) < 0 else -float(bend)), seam
 
 
 class _Joined:
@@ -287,17 +289,17 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
         grown = ndimage.binary_dilation(masks[i], iterations=2)
         for j in {int(x) - 1 for x in np.unique(regions[grown]) if x and x - 1 > i}:
             delta = np.linalg.norm(means[i] - means[j])
-            bend = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
-            if bend is None and delta >= cfg.colour_split_delta:
-                continue  # distinct colours that barely touch: nothing says they are one object
+            if delta >= cfg.colour_edge_delta and _stacked(masks, means, regions, i, j, height, cfg, ndimage):
+                apart.append((i, j))  # nor may they be joined through their other neighbours
+                continue
+            bend, seam = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
+            if seam < cfg.crease_min_length and delta >= cfg.colour_split_delta:
+                continue  # distinct colours that barely touch (a bottle's edge at a can's rim): nothing says they are one
             if bend is not None and bend == np.inf and delta >= cfg.colour_edge_delta:
                 continue  # one surface in front of another of another colour (a mug before a can)
             # the more two colours differ, the less bend it takes to believe they are two objects
             min_bend = cfg.colour_crease_deg * cfg.colour_split_delta / max(delta, 1e-6)
             if bend is not None and delta >= cfg.colour_split_delta and bend >= min_bend:
-                continue
-            if delta >= cfg.colour_edge_delta and _stacked(masks, means, regions, i, j, height, cfg, ndimage):
-                apart.append((i, j))  # nor may they be joined through their other neighbours
                 continue
             joins.append((delta, i, j))
     joined = _Joined(range(n))
