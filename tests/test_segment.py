@@ -379,3 +379,18 @@ def test_distinct_colours_touching_at_a_few_pixels_are_not_joined():
     corner[5:20, 10:30] = True  # ... or meeting at one corner: 2 px of seam
     corner[19:35, 30:50] = True
     assert len(_split_by_colour(corner, lab, points, normals, height, cfg, ndimage)) == 2
+
+
+def test_a_large_object_seen_in_other_pieces_each_frame_is_one_track():
+    # a tray seen whole, then only its left rim (frames 7-9) while a new track shows its right rim (from frame 8):
+    # the right rim is far from the left one, but lies where the tray was seen a frame or two before
+    rng = np.random.default_rng(3)
+    left = lambda: rng.uniform([0.0, 0.0, 0.0], [0.02, 0.2, 0.03], (100, 3))  # noqa: E731
+    right = lambda: rng.uniform([0.18, 0.0, 0.0], [0.2, 0.2, 0.03], (100, 3))  # noqa: E731
+    whole = lambda: rng.uniform([0.0, 0.0, 0.0], [0.2, 0.2, 0.03], (300, 3))  # noqa: E731
+    tray = {t: (whole() if t <= 7 else left()) for t in range(10)}
+    rim = {t: right() for t in range(8, 16)}
+    assert len(_tracker_with([(tray, [50, 20, 10]), (rim, [50, 20, 10])]).merged()) == 1
+    # an object that appears beside it is not part of it
+    beside = {t: rng.uniform([0.26, 0.0, 0.0], [0.3, 0.2, 0.03], (100, 3)) for t in range(8, 16)}
+    assert len(_tracker_with([(tray, [50, 20, 10]), (beside, [50, 20, 10])]).merged()) == 2

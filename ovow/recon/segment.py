@@ -475,9 +475,11 @@ class _Tracker:
             return False
         if np.linalg.norm(self._colour(g) - self._colour([j])) >= cfg.colour_split_delta:
             return False
-        before = [self.samples[k][ref] for k in g if ref in self.samples[k]]
+        # what the group showed in the last few frames up to then: a large object seen in pieces (a moving
+        # tray's rim) shows a different piece each frame
+        before = [p for k in g for t, p in self.samples[k].items() if ref - cfg.handover - 1 <= t <= ref]
         if not before:
-            return False  # the group is not seen in the hand-over frame
+            return False  # the group is not seen in the hand-over frames
         return bool(cKDTree(np.concatenate(before)).query(self.samples[j][start], k=1)[0].min() < 2 * cfg.fragment_gap)
 
     def merged(self) -> list[dict[int, np.ndarray]]:
