@@ -394,3 +394,25 @@ def test_a_large_object_seen_in_other_pieces_each_frame_is_one_track():
     # an object that appears beside it is not part of it
     beside = {t: rng.uniform([0.26, 0.0, 0.0], [0.3, 0.2, 0.03], (100, 3)) for t in range(8, 16)}
     assert len(_tracker_with([(tray, [50, 20, 10]), (beside, [50, 20, 10])]).merged()) == 2
+
+
+def test_the_level_seam_not_the_colour_parts_an_object_from_what_it_stands_on():
+    # the front of a brown tube standing flush on a grey can, seen square on: a tongue of the can's grey
+    # (a blurred edge, a shadow) reaches three rows above the seam; the seam's height, not colour, parts them
+    from scipy import ndimage
+
+    from ovow.recon.components import _split_by_colour
+
+    h, w = 40, 30
+    rows = np.arange(h)[:, None].repeat(w, 1)
+    height = 0.13 - rows * 0.0025  # 2.5 mm a row: the seam below row 21 is at 7.6 cm
+    points = np.zeros((h, w, 3))
+    points[..., 2] = 0.7
+    lab = np.zeros((h, w, 3), np.float32)
+    lab[rows < 22] = [30, 15, 25]
+    lab[rows >= 22] = [80, 0, 0]
+    lab[19:22, 8:20] = [80, 0, 0]
+    parts = _split_by_colour(np.ones((h, w), bool), lab, points, np.zeros((h, w, 3)), height, SegmentConfig(), ndimage)
+    assert len(parts) == 2
+    lower = max(parts, key=lambda p: p[-1].sum())
+    assert not lower[:20].any()  # the tongue's upper rows are the tube's

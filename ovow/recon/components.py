@@ -229,8 +229,9 @@ class _Joined:
 
 
 def _stacked(masks: list[np.ndarray], means: list[np.ndarray], regions: np.ndarray, i: int, j: int,
-             height: np.ndarray, cfg: SegmentConfig, ndimage) -> bool:
-    """Whether colour regions ``i`` and ``j`` are an object standing flush on another of another colour.
+             height: np.ndarray, cfg: SegmentConfig, ndimage) -> tuple[int, int, float] | None:
+    """(upper, lower, seam height) when colour regions ``i`` and ``j`` are an object standing flush on
+    another of another colour, else None.
 
     They meet at a level seam (its heights above the support spread less than
     ``stack_seam_spread``) with one region above it, rising at least ``stack_rise`` over it (not a
@@ -242,22 +243,22 @@ def _stacked(masks: list[np.ndarray], means: list[np.ndarray], regions: np.ndarr
     a, b = masks[i], masks[j]
     seam = (ndimage.binary_dilation(b) & a) | (ndimage.binary_dilation(a) & b)
     if seam.sum() < cfg.crease_min_length:
-        return False
+        return None
     lo, mid, hi = np.percentile(height[seam], [10, 50, 90])
     tol = cfg.stack_seam_spread
     if hi - lo > tol:
-        return False
+        return None
     upper, lower = (i, j) if np.median(height[a]) > np.median(height[b]) else (j, i)
     up, down = height[masks[upper]], height[masks[lower]]
     if np.percentile(up, 90) - mid < cfg.stack_rise:
-        return False
+        return None
     if (up < mid - tol).mean() > cfg.stack_outliers or (down > mid + tol).mean() > cfg.stack_outliers:
-        return False
+        return None
     # it rests on the lower one along most of its bottom outline (a drill's body overhangs its grip)
     outline = masks[upper] & ~ndimage.binary_erosion(masks[upper])
     bottom = outline & (height < mid + tol)
     if (bottom & ndimage.binary_dilation(masks[lower], iterations=2)).sum() < cfg.stack_contact * bottom.sum():
-        return False
+        return None
 
     def band(k: int, other: int, side: float) -> bool:
         """Whether region ``k`` touches a region of ``other``'s colour beyond the seam on ``side`` (+1 above, -1 below)."""
@@ -265,7 +266,7 @@ def _stacked(masks: list[np.ndarray], means: list[np.ndarray], regions: np.ndarr
         return any(np.linalg.norm(means[m] - means[other]) < cfg.colour_edge_delta
                    and side * (np.median(height[masks[m]]) - mid) > tol for m in near - {upper, lower})
 
-    return not (band(upper, lower, 1.0) or band(lower, upper, -1.0))
+    return None if band(upper, lower, 1.0) or band(lower, upper, -1.0) else (upper, lower, float(mid))
 
 
 def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, normals: np.ndarray, height: np.ndarray,
@@ -289,8 +290,9 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
         grown = ndimage.binary_dilation(masks[i], iterations=2)
         for j in {int(x) - 1 for x in np.unique(regions[grown]) if x and x - 1 > i}:
             delta = np.linalg.norm(means[i] - means[j])
-            if delta >= cfg.colour_edge_delta and _stacked(masks, means, regions, i, j, height, cfg, ndimage):
-                apart.append((i, j))  # nor may they be joined through their other neighbours
+            stack = _stacked(masks, means, regions, i, j, height, cfg, ndimage) if delta >= cfg.colour_edge_delta else None
+            if stack is not None:
+                apart.append(stack)  # nor may they be joined through their other neighbours
                 continue
             bend, seam = _seam_bend(masks[i], masks[j], points, normals, cfg.jump, ndimage)
             if seam < cfg.crease_min_length and delta >= cfg.colour_split_delta:
@@ -305,12 +307,23 @@ def _split_by_colour(comp: np.ndarray, lab: np.ndarray, points: np.ndarray, norm
     joined = _Joined(range(n))
     for _, i, j in sorted(joins):  # the most alike first, so each object's own regions are one before any seam between two
         ri, rj = joined.root(i), joined.root(j)
-        if ri != rj and not any({joined.root(x), joined.root(y)} == {ri, rj} for x, y in apart):
+        if ri != rj and not any({joined.root(x), joined.root(y)} == {ri, rj} for x, y, _ in apart):
             joined.join(j, i)
     groups: dict[int, np.ndarray] = {}
     for i, m in enumerate(masks):
         groups[joined.root(i)] = groups.get(joined.root(i), np.zeros_like(comp)) | m
-    return list(groups.values())
+    # where one stands on the other the level seam, not the colours, parts them: the colour of a pixel or two
+    # along it (shading, a blurred edge) would grow the lower object's mesh a spike up into the upper one
+    for upper, lower, mid in apart:
+        up, down = groups[joined.root(upper)], groups[joined.root(lower)]
+        near = ndimage.binary_dilation(ndimage.binary_dilation(up) & down | ndimage.binary_dilation(down) & up,
+                                       iterations=cfg.stack_band)
+        rise, sink = near & down & (height > mid), near & up & (height < mid)
+        up |= rise
+        up &= ~sink
+        down |= sink
+        down &= ~rise
+    return [g for g in groups.values() if g.any()]
 
 
 def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, valid: np.ndarray,

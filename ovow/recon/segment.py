@@ -102,6 +102,7 @@ class SegmentConfig:
     stack_rise: float = 0.02  #: m: ... if the upper one rises this much above the seam (a box's top face does not)
     stack_outliers: float = 0.1  #: ... all but this share of each region's pixels on its side of the seam
     stack_contact: float = 0.6  #: ... the upper one bordering the lower along this share of its outline below the seam
+    stack_band: int = 3  #: px (working resolution): within this of such a seam, its height parts the two, not colour
     match_radius: float = 0.015  #: m, a point overlaps a track when this close to its predicted points
     min_overlap: float = 0.25  #: overlap below which a component does not continue a track
     piece_cover: float = 0.5  #: a matched component lying on a track (share >= this) but covering less of its predicted
