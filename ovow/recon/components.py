@@ -5,7 +5,8 @@ extent, split where neighbours jump in depth or fold into a concave crease (two 
 meeting); the pixels just above the table (an object's blurred foot, which bridges objects
 standing close) connect nothing and join their object afterwards. Each component is cut
 into colour regions (k-means), and two regions of distinct colours meeting at a concave
-seam are two objects (a mug against a drill). A level piece a few millimetres above the
+seam are two objects (a mug against a drill), as are two colours one above the other at a
+level seam (a tube standing flush on a box). A level piece a few millimetres above the
 table in a colour rare on it is a flat object (a plate thinner than the plane tolerance).
 Then parts of one object are joined (a cup's inner wall, a tray's floor inside its rim or
 its rim, a bowl's front wall cut off at the rim, all of the object's colour; two pieces of

@@ -15,14 +15,16 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
    stacked on another) do not connect, nor do pixels within ``core_height`` of the
    support (the blurred feet of objects standing close); a component's colour regions
    of distinct colours meeting at a concave seam are split apart (touching objects at the
-   same depth); parts of one object seen apart are joined again (a tray's rim, two pieces of
+   same depth), and so are two colours one above the other at a level seam (an object standing
+   flush on another); parts of one object seen apart are joined again (a tray's rim, two pieces of
    one colour cut apart by an object in front of them); a level piece too thin to rise above
    ``tau_plane``, of a colour rare on the table or standing clear of the table's depth noise
    with a step at its border, is a flat object (or the flat leg of the object it touches, of its colour); what does not stand
    on the table (in 3D and in the image) is dropped.
 4. **Tracking**: components are matched to the instances of the previous frames by 3D
    overlap after a constant-velocity prediction, with the Hungarian method
-   (``scipy.optimize.linear_sum_assignment``), then by centroid distance; a second piece
+   (``scipy.optimize.linear_sum_assignment``), then by centroid distance; a component that
+   covers two instances of two colours seen just before is split between them; a second piece
    of an occluded instance joins it; tracks broken by a short gap are joined, and so are
    tracks that are pieces of one object (seen apart in some frames only, keeping their
    distance as they move).
