@@ -103,3 +103,27 @@ def test_real_scene_reconstructs_assembles_and_stays_still(name, tmp_path, monke
     assert all(inst.mesh.watertight for inst in scene.instances)
     report = ovow.verify(scene)  # as in docs/real_tabletop.md
     assert report.stable, [(o.label, o.max_displacement) for o in report.objects if not o.stable]
+
+
+def test_meat_can_under_the_soup_can_reaches_back_under_all_of_it():
+    """scene3: the soup can stands on the meat can and hides its top. The space under all of the soup
+    can (its lid, seen high above the meat can, tells its footprint) is the meat can's: 363 cm^3 (true
+    about 470); held up under the soup can's seen front only it was a 192 cm^3 wedge and the soup can
+    fell off it backwards in MuJoCo."""
+    import trimesh
+
+    from ovow.recon.geometry import transform
+    from ovow.recon.mesh import reconstruct_mesh
+
+    seq = ovow.open_sequence(DATA / "scene3")
+    camera = track_camera(seq).camera
+    dec = decompose(seq, camera)
+
+    def centre(track):
+        r, c = np.nonzero(track.masks[0])
+        return np.array([r.mean(), c.mean()])
+
+    meat = min(dec.tracks, key=lambda tr: np.linalg.norm(centre(tr) - [261, 158]))  # the blue can, bottom left
+    assert np.linalg.norm(centre(meat) - [261, 158]) < 15
+    mesh, pose = reconstruct_mesh(seq, camera, meat.masks, 0, support=dec.support.ground())
+    assert trimesh.Trimesh(transform(mesh.vertices, pose), mesh.faces).volume > 300e-6

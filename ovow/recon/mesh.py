@@ -524,8 +524,9 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
                     up: np.ndarray, lateral: np.ndarray, tol: float) -> np.ndarray:
     """Seen points (fusion frame) of what rests on the object: empty when nothing does.
 
-    Candidates are the pixels near the mask whose points lie within the object's width across the
-    view (along ``lateral``, :func:`_across_view`) and no lower than its top. A connected region of them rests on the object when its lowest
+    Candidates are the pixels near the mask (within three times its size, not across a depth edge)
+    whose points lie within the object's width across the view (along ``lateral``,
+    :func:`_across_view`) and no lower than its top. A connected region of them rests on the object when its lowest
     point is within ``tol`` of the object's highest seen point (none lower) and its lowest edge
     touches the object's seen surface along at least a quarter of the object's width. Something
     standing behind the object shows its lowest point higher (the line of sight over the object's
@@ -536,8 +537,11 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     from scipy.spatial import cKDTree
 
     u_seen, top = seen @ lateral, float(np.max(seen @ up))
-    size = int(np.sqrt(mask.sum()))  # a region further away than the object is wide is not on it
+    # a region must touch the object to rest on it, but may reach up well beyond the object's own size:
+    # a can's lid, which tells its whole footprint, is higher above a meat can than the meat can is wide
+    size = 3 * int(np.sqrt(mask.sum()))
     near = (cv2.dilate(mask.astype(np.uint8), np.ones((2 * size + 1,) * 2, np.uint8)) > 0) & ~mask & (depth > 0)
+    near &= ~_depth_edges(depth)  # so that it does not run on into what stands behind it
     cam_pts, pixels = backproject(depth, K, near)
     pts, (rows, cols) = transform(cam_pts, invert_se3(ref_to_cam)), pixels.T
     u, h = pts @ lateral, pts @ up
@@ -569,6 +573,19 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
         if len(edge) >= 10 and np.ptp(edge @ lateral) >= 0.25 * width:
             on_top.append(p_region)
     return np.concatenate(on_top) if on_top else np.zeros((0, 3))
+
+
+def _depth_edges(depth: np.ndarray, jump: float = 0.01, jump_rel: float = 0.03) -> np.ndarray:
+    """(H, W) bool: pixels with a 4-neighbour farther in depth than ``jump`` + ``jump_rel`` x depth."""
+    tol = jump + jump_rel * depth
+    out = np.zeros(depth.shape, bool)
+    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
+    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
+    out[1:] |= dy
+    out[:-1] |= dy
+    out[:, 1:] |= dx
+    out[:, :-1] |= dx
+    return out
 
 
 def _below_seen_bottom(points: np.ndarray, seen: np.ndarray, up: np.ndarray, plane_d: float | None, voxel: float,
