@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ovow.errors import require
+from ovow.recon.geometry import depth_edges
 from ovow.scene import Camera
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -103,19 +104,6 @@ def _crease(cam_pts: np.ndarray, normals: np.ndarray, k: int, cos_tol: float, mi
     if count:
         sizes = np.bincount(labels.ravel())
         out &= sizes[labels] >= min_length
-    return out
-
-
-def _jumps(depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
-    """(h, w) bool: pixels with a 4-neighbour farther in depth than the jump tolerance."""
-    tol = cfg.jump + cfg.jump_rel * depth
-    out = np.zeros(depth.shape, bool)
-    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
-    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
-    out[1:] |= dy
-    out[:-1] |= dy
-    out[:, 1:] |= dx
-    out[:, :-1] |= dx
     return out
 
 
@@ -338,7 +326,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     # height and were taken for it; the support never shows through the middle of an object
     obj = ndimage.binary_fill_holes(obj) & valid
     k = cfg.normal_window
-    jumps = _jumps(np.where(valid, depth, 0.0), cfg)
+    jumps = depth_edges(np.where(valid, depth, 0.0), cfg.jump, cfg.jump_rel)
     normals = _normals(cam_pts, valid, k, jumps)
     cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
     height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)

@@ -81,6 +81,19 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return rows, cols, z
 
 
+def depth_edges(depth: np.ndarray, jump: float, jump_rel: float) -> np.ndarray:
+    """(H, W) bool: pixels with a 4-neighbour farther in depth than ``jump`` + ``jump_rel`` x depth (metres)."""
+    tol = jump + jump_rel * depth
+    out = np.zeros(depth.shape, bool)
+    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
+    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
+    out[1:] |= dy
+    out[:-1] |= dy
+    out[:, 1:] |= dx
+    out[:, :-1] |= dx
+    return out
+
+
 def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """(..., 4, 4) rigid transforms taking points P (..., N, 3) onto Q (..., N, 3) in least squares."""
     p0, q0 = P.mean(axis=-2, keepdims=True), Q.mean(axis=-2, keepdims=True)

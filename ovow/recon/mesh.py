@@ -45,7 +45,7 @@ import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
 from ovow.recon.completion import complete
-from ovow.recon.geometry import backproject, horizontal_basis, project, transform
+from ovow.recon.geometry import backproject, depth_edges, horizontal_basis, project, transform
 from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
@@ -101,6 +101,10 @@ class MeshConfig:
     #: a block under a slab showed its front face only and came out a thin wedge that tipped over
     #: (suite deformable seed 4); whatever the completion says, it holds up what rests on it
     resting_tol_voxels: float = 2.0
+    #: m, plus resting_edge_jump_rel x depth: what rests on the object is not looked for across a depth step
+    #: larger than this (into what stands behind it)
+    resting_edge_jump: float = 0.01
+    resting_edge_jump_rel: float = 0.03
     #: a soft object's template (the pipeline re-meshes deformables with this on) is only as thick as its
     #: seen side shows: no space another object hides (a slab on a block grew into the block), no filled
     #: foot, and nothing lower than the lowest seen point along the same line of sight (the front face of a
@@ -408,7 +412,8 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
     if not config.soft_template:
         lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
         on_top = _resting_on_top(seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts,
-                                 up, lateral, config.resting_tol_voxels * grid.voxel)
+                                 up, lateral, config.resting_tol_voxels * grid.voxel,
+                                 (config.resting_edge_jump, config.resting_edge_jump_rel))
         if len(on_top):
             below_top = seen_pts @ up.astype(np.float32) <= top
             # ... straight back along the line of sight from our seen width, not the whole footprint of a
@@ -521,7 +526,7 @@ def _across_view(seen: np.ndarray, up: np.ndarray, eye: np.ndarray) -> np.ndarra
 
 
 def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray, seen: np.ndarray,
-                    up: np.ndarray, lateral: np.ndarray, tol: float) -> np.ndarray:
+                    up: np.ndarray, lateral: np.ndarray, tol: float, edge: tuple[float, float]) -> np.ndarray:
     """Seen points (fusion frame) of what rests on the object: empty when nothing does.
 
     Candidates are the pixels near the mask (within three times its size, not across a depth edge)
@@ -541,7 +546,7 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
     # a can's lid, which tells its whole footprint, is higher above a meat can than the meat can is wide
     size = 3 * int(np.sqrt(mask.sum()))
     near = (cv2.dilate(mask.astype(np.uint8), np.ones((2 * size + 1,) * 2, np.uint8)) > 0) & ~mask & (depth > 0)
-    near &= ~_depth_edges(depth)  # so that it does not run on into what stands behind it
+    near &= ~depth_edges(depth, *edge)  # so that it does not run on into what stands behind it
     cam_pts, pixels = backproject(depth, K, near)
     pts, (rows, cols) = transform(cam_pts, invert_se3(ref_to_cam)), pixels.T
     u, h = pts @ lateral, pts @ up
@@ -573,19 +578,6 @@ def _resting_on_top(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_c
         if len(edge) >= 10 and np.ptp(edge @ lateral) >= 0.25 * width:
             on_top.append(p_region)
     return np.concatenate(on_top) if on_top else np.zeros((0, 3))
-
-
-def _depth_edges(depth: np.ndarray, jump: float = 0.01, jump_rel: float = 0.03) -> np.ndarray:
-    """(H, W) bool: pixels with a 4-neighbour farther in depth than ``jump`` + ``jump_rel`` x depth."""
-    tol = jump + jump_rel * depth
-    out = np.zeros(depth.shape, bool)
-    dy = np.abs(np.diff(depth, axis=0)) > np.minimum(tol[1:], tol[:-1])
-    dx = np.abs(np.diff(depth, axis=1)) > np.minimum(tol[:, 1:], tol[:, :-1])
-    out[1:] |= dy
-    out[:-1] |= dy
-    out[:, 1:] |= dx
-    out[:, :-1] |= dx
-    return out
 
 
 def _below_seen_bottom(points: np.ndarray, seen: np.ndarray, up: np.ndarray, plane_d: float | None, voxel: float,
