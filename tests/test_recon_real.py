@@ -3,8 +3,8 @@
 Counts per scene (shared/data/README.md): scene0-3 are approximate by eye ("~10"), so the
 range accepted there is one more than the README (one object split in two, or a miscount)
 down to one less than the CPU segmenter finds today, which is itself short of the README
-by the joins it is known to make (docs/real_tabletop.md: a can stacked on a can, objects
-touching at the same depth stay one instance). scene4 and scene5 are exact counts (4 and
+by the joins it is known to make (docs/real_tabletop.md: objects touching at the same depth
+stay one instance, a can in a bowl joins the bowl). scene4 and scene5 are exact counts (4 and
 3), and are found exactly. A regression that joins or splits more than that fails.
 """
 
@@ -26,7 +26,8 @@ if not DATA.is_dir():  # the working tree may sit elsewhere; the data folder is 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real-tabletop data not present")
 
 #: scene -> (README count, fewest accepted, most accepted); known joins: scene1 the soup can with
-#: the small can; scene2 and scene3 the can stacked on the meat can, the can inside the teal bowl
+#: the small can; scene2 the can stacked on the meat can (in the pipeline); scene2 and scene3 the can
+#: inside the teal bowl; scene3 the drill with the mug
 COUNTS = {"scene0": (10, 9, 11), "scene1": (10, 8, 11), "scene2": (9, 6, 10), "scene3": (10, 7, 11),
           "scene4": (4, 4, 4), "scene5": (3, 3, 3)}
 #: scenes whose reconstruction stays still in MuJoCo: all of them (docs/real_tabletop.md; scene2-3's box cut
