@@ -142,11 +142,8 @@ def clip_off_points(v: np.ndarray, f: np.ndarray, points: np.ndarray, min_depth:
     least is pushed to the shallowest of them (a hull spanning a dent loses the slab over it).
     Returns the clipped hull, None when nothing is left, or False when no point was inside.
     """
-    tri = v[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1)
-    ok = length > 1e-12
-    n, d = n[ok] / length[ok, None], np.einsum("ij,ij->i", n[ok] / length[ok, None], tri[ok, 0])
+    n = _faces_normals(v, f)
+    d = (v @ n.T).max(axis=0)  # each face's plane offset: a convex hull lies below all of its face planes
     lo, hi = v.min(0) - min_depth, v.max(0) + min_depth
     near = points[((points >= lo) & (points <= hi)).all(axis=1)]
     if not len(near):

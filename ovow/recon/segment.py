@@ -355,8 +355,7 @@ class _Tracker:
                     # moved with what is hidden, not with the object, so the velocity stays, and the
                     # instance keeps its predicted points beside the piece (the whole tray seen again
                     # next frame would otherwise not overlap the piece enough and start a new instance)
-                    pred = self.points[j] + self.velocity[j] * dt
-                    self.points[j] = self._sub(np.concatenate([pred, cp]))
+                    self.points[j] = self._sub(np.concatenate([self._predicted(j, t), cp]))
                 else:
                     self.velocity[j] = (cp.mean(0) - self.points[j].mean(0)) / dt
                     self.points[j] = cp
@@ -427,7 +426,7 @@ class _Tracker:
 
         cfg = self.cfg
         recent = [j for j in live if t - self.last[j] <= cfg.handover]
-        out, changed = None, False
+        out = None
         for i, lab_id in enumerate(ids):
             covered = [j for j in recent if near_t[i, j] >= cfg.piece_cover]
             if len(covered) < 2:
@@ -446,8 +445,7 @@ class _Tracker:
                 out = labels.copy()
             top = int(out.max())
             out[mask] = np.where(owner == 0, lab_id, top + owner)
-            changed = True
-        return out if changed else None
+        return out
 
     def _colour(self, g: list[int]) -> np.ndarray:
         """(3,) comparison colour of tracks ``g`` (:func:`ovow.recon.components.colour_of`)."""
