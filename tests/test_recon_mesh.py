@@ -341,3 +341,28 @@ def test_soft_template_of_a_ball_still_reaches_the_ground():
     assert transform(mesh.vertices, pose)[:, 2].min() < 0.005
     iou, _ = _compare(mesh, pose, ball, poses[0, 0])
     assert iou > 0.8, iou
+
+
+def test_mask_pixels_along_another_instance_are_not_the_objects_surface():
+    """A found mask strays over a contact by a few pixels. Those pixels of a can standing on a box,
+    taken into the box's mask, raised the box's top; with the other instance's mask given
+    (``others``) the ring along it is not fused and the box keeps its height."""
+    import cv2
+    import trimesh
+
+    box = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box([0.12, 0.10, 0.06])))
+    can = Mesh(*(lambda m: (m.vertices, m.faces))(trimesh.creation.cylinder(radius=0.03, height=0.08, sections=32)))
+    poses = np.stack([make_pose(t=[0, 0, 0.03])[None], make_pose(t=[0, 0, 0.10])[None]])
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    camera = Camera(K[None], look_at([0.0, -0.45, 0.30], [0, 0, 0.06])[None], 256, 256)
+    seq = _render([box, can], poses, camera)
+    box_mask, can_mask = _masks(seq, 0), _masks(seq, 1)
+    grown = cv2.dilate(box_mask[0].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    stray = box_mask | (grown & can_mask)  # 3 px of the can's pixels along the contact
+    assert (stray & can_mask).sum() > 50
+    tops = {}
+    for name, others in (("trusted", None), ("ring", can_mask)):
+        mesh, pose = reconstruct_mesh(seq, camera, stray, 0, support=Ground(), others=others)
+        tops[name] = float(transform(mesh.vertices, pose)[:, 2].max())
+    # 6 cm tall: 9.6 cm with the stray pixels trusted, 6.3 cm with the ring distrusted
+    assert tops["trusted"] > 0.08 and abs(tops["ring"] - 0.06) < 0.005, tops

@@ -210,6 +210,20 @@ def test_pieces_of_one_object_seen_apart_in_some_frames_are_joined():
     assert len(tr.merged()) == 2
 
 
+def test_a_neighbour_whose_track_broke_off_is_not_a_piece_of_it():
+    # a can before a bottle, hidden for 15 frames (a passing object took its pixels): its two tracks are one
+    # can, reappearing where it was; the bottle, seen alone meanwhile, did not cover where the can was
+    rng = np.random.default_rng(4)
+    can = lambda: rng.uniform([0.0, 0.0, 0.0], [0.06, 0.06, 0.1], (100, 3))  # noqa: E731
+    bottle = lambda: rng.uniform([-0.01, 0.065, 0.0], [0.07, 0.13, 0.25], (100, 3))  # noqa: E731
+    early, late = {t: can() for t in range(0, 12)}, {t: can() for t in range(27, 40)}
+    tr = _tracker_with([(early, [40, 30, 20]), ({t: bottle() for t in range(40)}, [45, 15, 35]),
+                        (late, [41, 31, 20])])
+    groups = tr.merged()
+    assert len(groups) == 2
+    assert sorted(len(g) for g in groups) == [25, 40]  # the can's 12 + 13 frames, the bottle's 40
+
+
 def test_neighbours_seen_apart_in_every_frame_stay_two():
     rng = np.random.default_rng(1)
     a = {t: rng.uniform([0, 0, 0], [0.05, 0.05, 0.05], (100, 3)) for t in range(10)}
@@ -416,3 +430,33 @@ def test_the_level_seam_not_the_colour_parts_an_object_from_what_it_stands_on():
     assert len(parts) == 2
     lower = max(parts, key=lambda p: p[-1].sum())
     assert not lower[:20].any()  # the tongue's upper rows are the tube's
+
+
+def test_a_can_before_a_bottle_of_a_like_colour_is_its_own_instance():
+    # a red can standing in front of an orange bottle, its foot hidden by a box: the can reaches no higher
+    # than the bottle and not as low, as a cup's inner wall would, but it stands in front of the bottle
+    # (a depth edge where they meet), so it is not seen inside it (suite 4d seed 9)
+    bottle = (_box([0.08, 0.06, 0.26]), _still(make_pose(t=[-0.03, 0.06, 0.13])))
+    front = (_box([0.07, 0.04, 0.065]), _still(make_pose(t=[0.02, -0.075, 0.0325])))
+    seq, camera = _film([bottle, _can([0.02, -0.015, 0.05]), front], [[190, 110, 40], [180, 40, 40], [60, 90, 160]],
+                        size=256)
+    dec = decompose(_without_masks(seq), camera)
+    can = np.stack([f.mask == 2 for f in seq])
+    assert max(_iou(tr.masks, can) for tr in dec.tracks) > 0.9  # 0.17, inside the bottle's mask, before
+
+
+def test_the_anchor_is_not_a_frame_where_the_mask_took_in_a_neighbour():
+    # a found mask is largest where it swallowed a neighbour (a tube passing before a can): its points span
+    # both, and a mesh built from that frame spans them too; the anchor is the largest steady-sized mask
+    from ovow.recon.segment import steady_anchor
+
+    T = 6
+    near, far = _can([0.0, -0.1, 0.05]), _can([0.0, 0.12, 0.05])
+    seq, camera = _film([(near[0], _still(near[1][0], T)), (far[0], _still(far[1][0], T))], [[200, 60, 40], [60, 60, 200]],
+                        n_frames=T)
+    own = np.stack([f.mask == 2 for f in seq])
+    masks = own.copy()
+    masks[1:3] |= np.stack([f.mask == 1 for f in seq])[1:3]  # two frames merged with the can in front
+    assert int(np.argmax(masks.reshape(T, -1).sum(1))) in (1, 2)
+    anchor = steady_anchor(seq, camera, masks, SegmentConfig())
+    assert anchor not in (1, 2)

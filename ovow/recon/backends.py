@@ -37,10 +37,12 @@ class Segmenter(Protocol):
 
 
 class Mesher(Protocol):
-    """Watertight object mesh and its object-to-world pose at the anchor frame."""
+    """Watertight object mesh and its object-to-world pose at the anchor frame; ``others`` (T, H, W) bool
+    holds the other instances' pixels (a mesher may distrust its mask along them, or ignore it)."""
 
     def __call__(
-        self, seq, camera: Camera, masks: np.ndarray, anchor: int, *, support=None, poses_world=None, config=None
+        self, seq, camera: Camera, masks: np.ndarray, anchor: int, *, support=None, poses_world=None, others=None,
+        config=None
     ) -> tuple[Mesh, np.ndarray]: ...
 
 

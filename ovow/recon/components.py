@@ -394,7 +394,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
             out[sl][piece] = n_out
     if not out.any():
         return out
-    labels = _merge_and_ground(out, height, on_support, lab, cfg, ndimage)
+    labels = _merge_and_ground(out, height, depth, jumps, on_support, lab, cfg, ndimage)
     labels = _join_occluded(labels, cam_pts, height, lab, cfg, ndimage)
     return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
 
@@ -582,14 +582,16 @@ def _support_region(on_support: np.ndarray, ndimage) -> np.ndarray:
     return out.astype(bool)
 
 
-def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.ndarray, lab: np.ndarray,
-                      cfg: SegmentConfig, ndimage) -> np.ndarray:
+def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray, jumps: np.ndarray,
+                      on_support: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
     """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
 
     A part that touches another in the image, reaches no higher than it and does not reach
     down as far is seen *inside* it (a cup's inner wall, a lid) and, being the same object,
-    has its colour: one object (a can of another colour in a bowl stays apart); so is a part
-    whose surroundings are mostly other parts (a tray's floor within its rim). A stacked
+    has its colour: one object (a can of another colour in a bowl stays apart), unless it
+    stands in front of the other along their border (a can before a bottle, its foot hidden
+    by a third object: what is seen inside another lies behind its near rim, or level with
+    it); so is a part whose surroundings are mostly other parts (a tray's floor within its rim). A stacked
     object reaches higher than the one below it and stays separate. A component rests on the
     support when its lowest points are near the support's height *and* it borders visible
     support pixels in the image; components that neither rest nor touch (through others)
@@ -619,10 +621,27 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         borders[i] = int((grown & on_support[sl]).sum()) >= cfg.min_support_contact
     joined = _Joined(stats)
     root = joined.root
+
+    def in_front(i: int, j: int) -> bool:
+        """Part ``i`` is nearer than part ``j`` where they meet: a depth edge, ``i`` before ``j``."""
+        a, b = labels == i, labels == j
+        near_a = a & ndimage.binary_dilation(b, structure=ring)
+        near_b = b & ndimage.binary_dilation(a, structure=ring)
+        if not near_a.any() or not near_b.any():
+            return False
+        d_a, d_b = float(np.median(depth[near_a])), float(np.median(depth[near_b]))
+        return d_b - d_a > cfg.jump + cfg.jump_rel * d_a
+
+    near_jump = ndimage.binary_dilation(jumps)
+
+    def debris(i: int) -> bool:
+        """Part ``i`` lies (nearly) all on or next to depth edges: mixed pixels along an object's outline."""
+        return float(near_jump[labels == i].mean()) >= cfg.debris_edge_share
+
     for i in sorted(stats, key=lambda i: stats[i][1]):
         lo, hi = stats[i]
         hosts = [j for j in adjacent[i] if stats[j][1] + cfg.nest_tol >= hi and stats[j][0] + cfg.nest_tol < lo
-                 and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta]
+                 and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta and not in_front(i, j)]
         if hosts:
             joined.join(i, max(hosts, key=lambda j: stats[j][1] - stats[j][0]))
     area = {i: int((labels == i).sum()) for i in stats}
@@ -630,11 +649,14 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, on_support: np.nda
         # a smaller part of the host's colour, no higher (or as high as a rim: a tray's rim cut off from
         # its floor), that fills in the host's outline is part of it (a bowl's front wall cut off from
         # its inside at the rim); a neighbour that sticks out is not, nor one wholly below the host's
-        # lowest points (what it stands on flush, split off by colour: _stacked)
+        # lowest points (what it stands on flush, split off by colour: _stacked), nor one the host stands in
+        # front of (a cone behind a bowl of its colour), unless it is edge debris (mixed depth pixels behind a
+        # lid's edge, which would become an object of their own)
         hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.rim_rise
                  and stats[i][1] > stats[j][0] + cfg.stack_seam_spread
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
-                 and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop]
+                 and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop
+                 and not (in_front(j, i) and not debris(i))]
         if hosts and root(i) != root(hosts[0]):
             joined.join(i, max(hosts, key=lambda j: area[j]))
     for i in stats:

@@ -75,6 +75,11 @@ class MeshConfig:
     #: space hidden by another object is ours only up to this far above our highest seen point
     occluded_headroom_voxels: float = 1.0
     mask_dilation_px: int = 2  #: the anchor mask frustum is grown by this many pixels (mask edge error)
+    #: pixels of our mask this close to another instance's mask are not fused, nor counted as seen points
+    #: of ours, and the space behind them is ours only up to our top: found masks stray over a contact by
+    #: 1-3 px (suite 4d seed 2, no masks: 99 % of the can's pixels of the book within 3 px of the book's
+    #: mask), and those pixels of a can standing on a book raised the book's top into the can
+    boundary_ring_px: int = 3
     consistency_tol: float = 0.01  #: a view sees "through" the anchor surface when deeper by this (m)
     max_see_through: float = 0.05  #: views seeing through more of the anchor surface than this fraction are not used
     symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
@@ -129,8 +134,8 @@ class MeshConfig:
 
 
 def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, support: Ground | None = None,
-                     poses_world: np.ndarray | None = None, config: MeshConfig = MeshConfig()
-                     ) -> tuple[Mesh, np.ndarray]:
+                     poses_world: np.ndarray | None = None, others: np.ndarray | None = None,
+                     config: MeshConfig = MeshConfig()) -> tuple[Mesh, np.ndarray]:
     """Watertight mesh of one instance in its object frame, and its object-to-world pose at ``anchor``.
 
     Parameters
@@ -144,6 +149,8 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
         found, nothing is filled below what the views bound
     poses_world : (T, 4, 4) object-to-world motion when already known (rigid movers are fused in
         their own frame); None: only frames where the object did not move relative to the anchor
+    others : (T, H, W) bool, the other instances' pixels per frame; our pixels next to them
+        (``boundary_ring_px``) are taken as uncertain. None: every mask pixel is trusted
     config : :class:`MeshConfig`
 
     Returns
@@ -152,13 +159,14 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     pose : (4, 4) object-to-world at ``anchor``
     """
     masks = _check_inputs(seq, camera, masks, anchor, poses_world)
+    core = _CoreMasks(masks, others, config.boundary_ring_px)
     # ref = the frame we fuse in: world for static objects, the object's own frame for movers
     E = camera.world_to_camera
     ref_to_cam = E.copy() if poses_world is None else E @ np.asarray(poses_world, np.float64)
     seq = _FrameCache(seq)  # each view is read by several steps: decode it once
     frame0 = seq[anchor]
     K0 = camera.K[anchor]
-    pts_cam, _ = backproject(frame0.depth, K0, masks[anchor])
+    pts_cam, _ = backproject(frame0.depth, K0, core[anchor])
     if len(pts_cam) < config.min_points:
         raise ReconstructionError(
             f"frame {anchor} has only {len(pts_cam)} valid depth pixels inside the mask (need {config.min_points}); "
@@ -174,15 +182,15 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     eye = invert_se3(ref_to_cam[anchor])[:3, 3]  # the anchor camera's centre, fusion frame
     # a soft template keeps the grid padded on every side, as the deformable suite was measured with it
     grid = _Grid.around(anchor_pts, up, plane_d, config, eye=None if config.soft_template else eye)
-    occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, anchor, views, ref_to_cam, up,
-                                                             plane_d, anchor_pts, config)
+    occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, core, anchor, views, ref_to_cam,
+                                                             up, plane_d, anchor_pts, config)
     if config.soft_template:
         idx = np.flatnonzero(occ)
         occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel, eye)]] = False
     if config.symmetric_completion:
         occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
-    colors = _vertex_colors(mesh_v, seq, camera, masks, [anchor, *views], ref_to_cam, grid.voxel)
+    colors = _vertex_colors(mesh_v, seq, camera, core, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
     mesh = Mesh(mesh_v - center, mesh_f, vertex_colors=colors)
     if not mesh.watertight:  # _surface guarantees it; this guards the invariant other stages rely on
@@ -204,6 +212,29 @@ class _FrameCache:
         if t not in self._frames:
             self._frames[t] = self._seq[t]
         return self._frames[t]
+
+
+class _CoreMasks:
+    """``core[t]``: frame ``t``'s mask less its pixels within ``ring`` px of another instance's mask.
+
+    A frame whose core is under half its mask (a small object seen mostly along a contact) keeps its
+    whole mask: there the ring would be most of what is seen of it.
+    Computed per frame on demand: the mesh stage reads a dozen frames of a hundred.
+    """
+
+    def __init__(self, masks: np.ndarray, others: np.ndarray | None, ring: int):
+        self._masks, self._others, self._ring, self._cache = masks, others, int(ring), {}
+
+    def __getitem__(self, t: int) -> np.ndarray:
+        t = int(t)
+        if self._others is None or self._ring <= 0:
+            return self._masks[t]
+        if t not in self._cache:
+            cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
+            near = cv2.dilate(self._others[t].astype(np.uint8), np.ones((2 * self._ring + 1,) * 2, np.uint8)) > 0
+            core = self._masks[t] & ~near
+            self._cache[t] = core if 2 * core.sum() >= self._masks[t].sum() else self._masks[t]
+        return self._cache[t]
 
 
 def _check_inputs(seq, camera: Camera, masks, anchor: int, poses_world) -> np.ndarray:
@@ -369,8 +400,8 @@ class _Grid:
         return flat, inside
 
 
-def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, up, plane_d, anchor_pts: np.ndarray,
-                    config: MeshConfig):
+def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to_cam, up, plane_d,
+                    anchor_pts: np.ndarray, config: MeshConfig):
     """Occupancy (not carved, in the anchor mask frustum, above the support), TSDF and observed flags.
 
     Returns flat arrays over the grid: ``occ (N,) bool``, ``tsdf (N,) float32`` (in units of the
@@ -423,9 +454,10 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
             held[held] = _under_seen(seen_pts[held], on_top, up, grid.voxel)
             log.debug("something rests on the object: %d hidden voxels under it are held up", int(held.sum()))
             admitted |= held
-    # outside our own mask (hidden by another object, or in the dilation ring next to one) only up to
-    # our highest seen point: what hides the space above is resting on us (a mug on a book)
-    by_other = admitted & (mask0[r, c] == 0)
+    # outside our own mask (hidden by another object, or in the dilation ring next to one) and along a
+    # contact with another mask only up to our highest seen point: what hides the space above is resting
+    # on us (a mug on a book)
+    by_other = admitted & ~core[anchor][r, c]
     over = by_other & (seen_pts @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
     admitted &= ~over
     inside[inside] = admitted
@@ -445,7 +477,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, anchor, views, ref_to_cam, 
         d = np.zeros(len(active), np.float32)
         d[vis] = depth[rows[vis], cols[vis]]
         m = np.zeros(len(active), bool)
-        m[vis] = masks[t][rows[vis], cols[vis]]
+        m[vis] = core[t][rows[vis], cols[vis]]
         valid = d > 0  # 0 = no reading: says nothing about free space
         sdf = d - z
         # free space: the camera saw a surface behind this voxel

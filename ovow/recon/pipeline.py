@@ -255,11 +255,13 @@ def _support_for(track: Track, others: list[Track], seq, camera: Camera, support
 
 
 def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns: dict, config: ReconConfig,
-                    timings: dict, ground: Ground | None = None) -> tuple[Instance, dict]:
+                    timings: dict, ground: Ground | None = None, others: np.ndarray | None = None
+                    ) -> tuple[Instance, dict]:
     """Mesh, track and classify one instance; returns it with its meta record.
 
     ``support`` is the plane the mesh is filled down to (for a stacked object, its own bottom);
-    ``ground`` the scene's support plane, which a deformable object may touch but not sink into.
+    ``ground`` the scene's support plane, which a deformable object may touch but not sink into;
+    ``others`` (T, H, W) bool the other instances' pixels (the mesh stage distrusts our pixels next to them).
     """
     masks, anchor = tr.masks, tr.anchor
 
@@ -271,7 +273,8 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
             with _TIMINGS_LOCK:  # instances are built in parallel threads
                 timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
-    mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support, config=config.mesh)
+    mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support, others=others,
+                              config=config.mesh)
     result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, pose_anchor, config=config.track)
     extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     shape = timed("motion", rigid_fit_residual, seq, camera, masks, mesh.vertices, mesh.faces, result.poses,
@@ -286,7 +289,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     elif motion == Motion.RIGID and config.refuse_rigid and len(seq) > 1:
         # the first mesh saw the mover from the anchor only; its tracked poses let every frame add a side
         mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
-                             poses_world=result.poses, config=config.mesh)
+                             poses_world=result.poses, others=others, config=config.mesh)
         offset = invert_se3(result.poses[anchor]) @ pose2
         mesh, poses = mesh2, result.poses @ offset
     elif motion == Motion.DEFORMABLE:
@@ -294,7 +297,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
 
         # the first mesh was completed like a rigid object's (filled down to its support); a soft
         # template is only as thick as its seen side shows (MeshConfig.soft_template)
-        mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
+        mesh, pose_anchor = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support, others=others,
                                   config=replace(config.mesh, soft_template=True))
         deformed = timed("deform", track_deformable, seq, camera, masks, mesh, anchor, pose_anchor, support=ground)
         poses, vertices = deformed.poses, deformed.vertices
@@ -426,11 +429,20 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
         warnings.append("no support plane found; meshes are not filled down to a surface")
     instances, records = [], {}
     supports = [_support_for(tr, dec.tracks, seq, camera, support) for tr in dec.tracks]
+    # found masks stray over contacts by a few pixels: the mesh stage distrusts a ring along the other
+    # instances' masks (MeshConfig.boundary_ring_px). Given masks are taken as exact: with the suite's
+    # true masks the ring only lost seen surface (suite 4d seeds 0-5: CD-L2 0.70 -> 0.82 cm^2)
+    covered = None
+    if not dec.given_masks:
+        covered = np.zeros((T, seq.height, seq.width), np.uint8)  # how many instances claim each pixel
+        for tr in dec.tracks:
+            covered += tr.masks
 
     def build(job):
         tr, sup = job
         try:
-            return _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support)
+            return _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support,
+                                   others=None if covered is None else covered > tr.masks)
         except ReconstructionError as exc:
             return exc
 

@@ -43,11 +43,14 @@ from ovow.errors import require
 from ovow.progress import progress
 from ovow.recon.camera import auto_stride, scaled_intrinsics
 from ovow.recon.components import colour_of, frame_components, grid_points, lab_colour, to_world
+from ovow.recon.geometry import backproject
 from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground
 
 #: points per frame a track keeps for fragment merging
 FRAGMENT_SAMPLES = 150
+#: px: the anchor choice measures each mask's extent on every ANCHOR_STRIDE-th pixel
+ANCHOR_STRIDE = 4
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,9 @@ class SegmentConfig:
     flat_step_share: float = 0.5  #: ... a step: the support just around it lies lower than this share of its height
     flat_colour_bin: float = 20.0  #: CIELAB (weighted as colours are compared) bin size of the support's colour histogram
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
+    #: a part with this share of its pixels on or next to depth edges is edge debris (mixed depth pixels along
+    #: an outline: 97 % of a strip behind a real container's lid, 54 % of a cone seen behind a bowl)
+    debris_edge_share: float = 0.8
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
     colour_groups: int = 4  #: k of the k-means colour groups a component is split into before joining
@@ -119,6 +125,13 @@ class SegmentConfig:
     #: apart by a crease or jump line a few working pixels wide)
     fragment_covisible: float = 0.7  #: ... if seen together in at most this share of the frames either is seen
     fragment_steady: float = 0.02  #: m: ... and their centroids keep their distance within this (they move as one)
+    #: ... and, where one is seen without the other, it covers this share of where the other was (within
+    #: 2 fragment_gap): the whole object seen as one. A can before a bottle, its track broken off while a
+    #: passing tube took it, was joined to the bottle (suite 4d seed 9)
+    fragment_cover: float = 0.5
+    #: the anchor (largest mask) is chosen among the frames whose mask spans at most this much more than the
+    #: track's median (world extent of its points): not a frame where the mask took in a neighbour
+    anchor_extent_tol: float = 0.25
     seed: int = 0  #: RANSAC and subsampling
 
 
@@ -134,6 +147,8 @@ class Track:
     label: str
     masks: np.ndarray
     description: str = ""
+    #: the anchor frame when the segmenter chose it (see :func:`steady_anchor`); None: the largest mask
+    anchor_frame: int | None = None
 
     @property
     def areas(self) -> np.ndarray:
@@ -142,8 +157,8 @@ class Track:
 
     @property
     def anchor(self) -> int:
-        """Paper t*_i: the frame with the largest mask."""
-        return int(np.argmax(self.areas))
+        """Paper t*_i: the frame with the largest mask (of those of a steady size, when found masks)."""
+        return int(np.argmax(self.areas)) if self.anchor_frame is None else int(self.anchor_frame)
 
 
 @dataclass(frozen=True)
@@ -456,32 +471,41 @@ class _Tracker:
 
         Its centroid is close to the group's last one, or (a large object whose visible part
         changed, e.g. a moving tray seen from a moving camera) its first points touch the
-        group's last points and it has the group's colour.
+        group's last points and it has the group's colour. After a gap longer than ``max_gap``
+        it must have the group's colour and reappear where the group was last seen.
         """
         from scipy.spatial import cKDTree
 
         cfg = self.cfg
         start = min(self.frames[j])
         first, end = min(t for k in g for t in self.frames[k]), max(t for k in g for t in self.frames[k])
+        hidden_long = start - end > cfg.max_gap
         if start > end:
-            if start - end > cfg.max_gap:
-                return False
             last = next(self.centroids[k][end] for k in g if end in self.centroids[k])
-            if np.linalg.norm(self.centroids[j][start] - last) < 2 * cfg.match_distance:
+            if not hidden_long and np.linalg.norm(self.centroids[j][start] - last) < 2 * cfg.match_distance:
                 return True
             ref = end
         elif end - start <= cfg.handover and first < start and max(self.frames[j]) > end:
             ref = start  # a hand-over: the group ends just after ``j`` begins; compare where both are seen
         else:
             return False
-        if np.linalg.norm(self._colour(g) - self._colour([j])) >= cfg.colour_split_delta:
+        # after a long gap the colour too must be the group's, not merely alike
+        if np.linalg.norm(self._colour(g) - self._colour([j])) >= (
+                cfg.colour_edge_delta if hidden_long else cfg.colour_split_delta):
             return False
         # what the group showed in the last few frames up to then: a large object seen in pieces (a moving
         # tray's rim) shows a different piece each frame
         before = [p for k in g for t, p in self.samples[k].items() if ref - cfg.handover - 1 <= t <= ref]
         if not before:
             return False  # the group is not seen in the hand-over frames
-        return bool(cKDTree(np.concatenate(before)).query(self.samples[j][start], k=1)[0].min() < 2 * cfg.fragment_gap)
+        before, first_pts, r = np.concatenate(before), self.samples[j][start], 2 * cfg.fragment_gap
+        if hidden_long:
+            # hidden longer than max_gap (a passing object took it meanwhile): it continues only where it was,
+            # its first view and the group's last one covering each other
+            return bool(min((cKDTree(before).query(first_pts, k=1, distance_upper_bound=r)[0] < r).mean(),
+                            (cKDTree(first_pts).query(before, k=1, distance_upper_bound=r)[0] < r).mean())
+                        >= cfg.fragment_cover)
+        return bool(cKDTree(before).query(first_pts, k=1)[0].min() < r)
 
     def merged(self) -> list[dict[int, np.ndarray]]:
         """Per-instance masks with broken tracks joined: one ends, another starts close by soon after."""
@@ -542,6 +566,8 @@ class _Tracker:
                     apart = np.array([np.linalg.norm(sa[t].mean(0) - sb[t].mean(0)) for t in both])
                     if max(gaps) > cfg.fragment_join_gap or apart.std() > cfg.fragment_steady:
                         continue
+                    if not self._seen_whole(sa, sb, both) or not self._seen_whole(sb, sa, both):
+                        continue
                     groups[a] += groups.pop(b)
                     infos[a] = info(groups[a])
                     infos.pop(b)
@@ -550,6 +576,28 @@ class _Tracker:
                 if merged:
                     break
         return groups
+
+    def _seen_whole(self, sa: dict[int, np.ndarray], sb: dict[int, np.ndarray], both: list[int]) -> bool:
+        """Whether piece ``a``, where seen without piece ``b``, covers where ``b`` was (the whole object seen
+        as one component, given to ``a``): pieces of one object are; a neighbour whose own track broke off
+        for a while (hidden, or taken by a passing object) is not, and stays apart.
+
+        ``sa``, ``sb``: per-frame world samples of the two; ``both``: the frames where both are seen.
+        The frames of ``a`` alone nearest to one where both are seen (within ``handover`` + 1: a mover
+        has not gone far) are compared with ``b``'s samples of that frame. No such frame: nothing
+        says otherwise.
+        """
+        from scipy.spatial import cKDTree
+
+        cfg = self.cfg
+        both_arr = np.asarray(both)
+        pairs = [(t, int(both_arr[np.argmin(np.abs(both_arr - t))])) for t in sorted(set(sa) - set(sb))]
+        pairs = [(t, ref) for t, ref in pairs if abs(t - ref) <= cfg.handover + 1]
+        if not pairs:
+            return True
+        r = 2 * cfg.fragment_gap
+        cover = [(cKDTree(sa[t]).query(sb[ref], k=1, distance_upper_bound=r)[0] < r).mean() for t, ref in pairs]
+        return float(np.median(cover)) >= cfg.fragment_cover
 
 
 def _upsample(mask: np.ndarray, stride: int, depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
@@ -646,8 +694,33 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         else:
             kept.append(masks)
     names = _name_tracks(seq, camera, kept, support.normal, labeller)
-    tracks = [Track(label, masks, desc) for (label, desc), masks in zip(names, kept)]
+    tracks = [Track(label, masks, desc, steady_anchor(seq, camera, masks, cfg))
+              for (label, desc), masks in zip(names, kept)]
     return Decomposition(tracks, planes, support, dropped)
+
+
+def steady_anchor(seq, camera: Camera, masks: np.ndarray, cfg: SegmentConfig) -> int:
+    """The largest of the masks whose points span no more than ``anchor_extent_tol`` over the track's
+    median span (robust 5-95 % extent in world).
+
+    A found mask is largest where it took in a neighbour (a tube passing before a can): its points
+    then span both objects, and the mesh built from it spans them too (suite 4d seed 9: 20-40 cm deep
+    meshes of 7 cm objects). An object's own extent stays put however it moves or turns.
+    """
+    areas = masks.reshape(len(masks), -1).sum(axis=1)
+    seen = np.flatnonzero(areas > 0)
+    span = np.zeros(len(masks))
+    for t in seen:
+        pts, _ = backproject(seq[t].depth, camera.K[t], masks[t], stride=ANCHOR_STRIDE)
+        if len(pts) >= 10:
+            c2w = camera.camera_to_world(t)
+            lo, hi = np.percentile(pts @ c2w[:3, :3].T, [5, 95], axis=0)
+            span[t] = float(np.linalg.norm(hi - lo))
+    measured = seen[span[seen] > 0]
+    if len(measured) < 3:
+        return int(np.argmax(areas))
+    steady = measured[span[measured] <= (1.0 + cfg.anchor_extent_tol) * np.median(span[measured])]
+    return int(steady[np.argmax(areas[steady])])
 
 
 def _from_given_masks(seq, camera, cfg, keys, grid, labeller) -> Decomposition:
