@@ -394,7 +394,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
             out[sl][piece] = n_out
     if not out.any():
         return out
-    labels = _merge_and_ground(out, height, depth, jumps, on_support, lab, cfg, ndimage)
+    labels = _merge_and_ground(out, height, depth, rare, on_support, lab, cfg, ndimage)
     labels = _join_occluded(labels, cam_pts, height, lab, cfg, ndimage)
     return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
 
@@ -582,7 +582,7 @@ def _support_region(on_support: np.ndarray, ndimage) -> np.ndarray:
     return out.astype(bool)
 
 
-def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray, jumps: np.ndarray,
+def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray, rare: np.ndarray,
                       on_support: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
     """Join parts of one object, drop what rests on nothing; returns relabelled (h, w) int32 ids.
 
@@ -632,11 +632,10 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray,
         d_a, d_b = float(np.median(depth[near_a])), float(np.median(depth[near_b]))
         return d_b - d_a > cfg.jump + cfg.jump_rel * d_a
 
-    near_jump = ndimage.binary_dilation(jumps)
-
-    def debris(i: int) -> bool:
-        """Part ``i`` lies (nearly) all on or next to depth edges: mixed pixels along an object's outline."""
-        return float(near_jump[labels == i].mean()) >= cfg.debris_edge_share
+    def table_coloured(i: int) -> bool:
+        """Part ``i`` has the visible support's colour (``rare``: colours rare on it): table pixels just
+        above the plane's tolerance along an object's outline, or mixed depth pixels behind its edge."""
+        return float(rare[labels == i].mean()) < cfg.floor_rare
 
     for i in sorted(stats, key=lambda i: stats[i][1]):
         lo, hi = stats[i]
@@ -650,13 +649,13 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray,
         # its floor), that fills in the host's outline is part of it (a bowl's front wall cut off from
         # its inside at the rim); a neighbour that sticks out is not, nor one wholly below the host's
         # lowest points (what it stands on flush, split off by colour: _stacked), nor one the host stands in
-        # front of (a cone behind a bowl of its colour), unless it is edge debris (mixed depth pixels behind a
-        # lid's edge, which would become an object of their own)
+        # front of (a cone behind a bowl of its colour), unless it has the table's colour (a strip of table
+        # along a real container's outline, just above the plane's tolerance: it would become an object)
         hosts = [j for j in adjacent[i] if area[j] > 2 * area[i] and stats[i][1] <= stats[j][1] + cfg.rim_rise
                  and stats[i][1] > stats[j][0] + cfg.stack_seam_spread
                  and np.linalg.norm(colour[i] - colour[j]) < cfg.colour_split_delta
                  and _solidity((labels == i) | (labels == j)) >= _solidity(labels == j) - cfg.solidity_drop
-                 and not (in_front(j, i) and not debris(i))]
+                 and not (in_front(j, i) and not table_coloured(i))]
         if hosts and root(i) != root(hosts[0]):
             joined.join(i, max(hosts, key=lambda j: area[j]))
     for i in stats:

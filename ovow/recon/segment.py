@@ -96,9 +96,6 @@ class SegmentConfig:
     flat_step_share: float = 0.5  #: ... a step: the support just around it lies lower than this share of its height
     flat_colour_bin: float = 20.0  #: CIELAB (weighted as colours are compared) bin size of the support's colour histogram
     crease_min_length: int = 8  #: px (working resolution): shorter crease fragments are noise
-    #: a part with this share of its pixels on or next to depth edges is edge debris (mixed depth pixels along
-    #: an outline: 97 % of a strip behind a real container's lid, 54 % of a cone seen behind a bowl)
-    debris_edge_share: float = 0.8
     normal_window: int = 2  #: px (working resolution): half-width of the normal estimation window
     colour_split_delta: float = 40.0  #: CIELAB distance between two colour groups that may split a component
     colour_groups: int = 4  #: k of the k-means colour groups a component is split into before joining
