@@ -448,7 +448,7 @@ def test_a_can_before_a_bottle_of_a_like_colour_is_its_own_instance():
 def test_the_anchor_is_not_a_frame_where_the_mask_took_in_a_neighbour():
     # a found mask is largest where it swallowed a neighbour (a tube passing before a can): its points span
     # both, and a mesh built from that frame spans them too; the anchor is the largest steady-sized mask
-    from ovow.recon.segment import steady_anchor
+    from ovow.recon.segment import mask_span, steady_anchor
 
     T = 6
     near, far = _can([0.0, -0.1, 0.05]), _can([0.0, 0.12, 0.05])
@@ -458,5 +458,6 @@ def test_the_anchor_is_not_a_frame_where_the_mask_took_in_a_neighbour():
     masks = own.copy()
     masks[1:3] |= np.stack([f.mask == 1 for f in seq])[1:3]  # two frames merged with the can in front
     assert int(np.argmax(masks.reshape(T, -1).sum(1))) in (1, 2)
-    anchor = steady_anchor(seq, camera, masks, SegmentConfig())
+    spans = np.array([mask_span(seq[t].depth, camera.K[t], camera.camera_to_world(t), masks[t]) for t in range(T)])
+    anchor = steady_anchor(masks.reshape(T, -1).sum(1), spans, SegmentConfig())
     assert anchor not in (1, 2)

@@ -603,11 +603,11 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray,
     r = cfg.normal_window + 2  # reaches across the cut lines between two parts
     ring = np.ones((2 * r + 1,) * 2, bool)
     table = _support_region(on_support, ndimage)
-    stats, adjacent, borders, enclosed, colour, over = {}, {}, {}, {}, {}, {}
+    stats, adjacent, borders, enclosed, colour, over, reach = {}, {}, {}, {}, {}, {}, {}
     for i, box in enumerate(boxes, 1):
         if box is None:
             continue
-        sl = _grow_box(box, r, labels.shape)
+        sl = reach[i] = _grow_box(box, r, labels.shape)
         own = labels[sl] == i
         h = height[sl][own]
         stats[i] = (np.percentile(h, 3), np.percentile(h, 97))
@@ -624,18 +624,20 @@ def _merge_and_ground(labels: np.ndarray, height: np.ndarray, depth: np.ndarray,
 
     def in_front(i: int, j: int) -> bool:
         """Part ``i`` is nearer than part ``j`` where they meet: a depth edge, ``i`` before ``j``."""
-        a, b = labels == i, labels == j
+        # both parts' boxes grown by the ring: the dilations below stay within it
+        box = tuple(slice(min(p.start, q.start), max(p.stop, q.stop)) for p, q in zip(reach[i], reach[j]))
+        a, b = labels[box] == i, labels[box] == j
         near_a = a & ndimage.binary_dilation(b, structure=ring)
         near_b = b & ndimage.binary_dilation(a, structure=ring)
         if not near_a.any() or not near_b.any():
             return False
-        d_a, d_b = float(np.median(depth[near_a])), float(np.median(depth[near_b]))
+        d_a, d_b = float(np.median(depth[box][near_a])), float(np.median(depth[box][near_b]))
         return d_b - d_a > cfg.jump + cfg.jump_rel * d_a
 
     def table_coloured(i: int) -> bool:
         """Part ``i`` has the visible support's colour (``rare``: colours rare on it): table pixels just
         above the plane's tolerance along an object's outline, or mixed depth pixels behind its edge."""
-        return float(rare[labels == i].mean()) < cfg.floor_rare
+        return float(rare[reach[i]][labels[reach[i]] == i].mean()) < cfg.floor_rare
 
     for i in sorted(stats, key=lambda i: stats[i][1]):
         lo, hi = stats[i]

@@ -681,42 +681,45 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     kept, dropped = [], []
     for j, frames in enumerate(tracker.merged()):
         masks = np.zeros((T, H, W), bool)
+        spans = np.zeros(T)
         for t, m in frames.items():
-            masks[t] = _upsample(m, s, seq[t].depth, cfg)
+            depth = seq[t].depth
+            masks[t] = _upsample(m, s, depth, cfg)
+            spans[t] = mask_span(depth, camera.K[t], camera.camera_to_world(t), masks[t])
         area = int(masks.reshape(T, -1).sum(1).max())
         if area < cfg.tau_area:
             dropped.append(f"candidate {j}: largest mask {area} px < tau_area {cfg.tau_area}")
         elif len(frames) < min_frames:
             dropped.append(f"candidate {j}: seen in {len(frames)} frame(s) < {min_frames}")
         else:
-            kept.append(masks)
-    names = _name_tracks(seq, camera, kept, support.normal, labeller)
-    tracks = [Track(label, masks, desc, steady_anchor(seq, camera, masks, cfg))
-              for (label, desc), masks in zip(names, kept)]
+            kept.append((masks, spans))
+    names = _name_tracks(seq, camera, [m for m, _ in kept], support.normal, labeller)
+    tracks = [Track(label, masks, desc, steady_anchor(masks.reshape(T, -1).sum(1), spans, cfg))
+              for (label, desc), (masks, spans) in zip(names, kept)]
     return Decomposition(tracks, planes, support, dropped)
 
 
-def steady_anchor(seq, camera: Camera, masks: np.ndarray, cfg: SegmentConfig) -> int:
-    """The largest of the masks whose points span no more than ``anchor_extent_tol`` over the track's
-    median span (robust 5-95 % extent in world).
+def mask_span(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, mask: np.ndarray) -> float:
+    """m: robust (5-95 %) world extent of a mask's points; 0 when fewer than 10 have depth."""
+    pts, _ = backproject(depth, K, mask, stride=ANCHOR_STRIDE)
+    if len(pts) < 10:
+        return 0.0
+    lo, hi = np.percentile(pts @ cam_to_world[:3, :3].T, [5, 95], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def steady_anchor(areas: np.ndarray, spans: np.ndarray, cfg: SegmentConfig) -> int:
+    """The frame of the largest mask (``areas`` (T,) px) among those whose extent (``spans`` (T,), m,
+    :func:`mask_span`; 0: not measured) exceeds the track's median by at most ``anchor_extent_tol``.
 
     A found mask is largest where it took in a neighbour (a tube passing before a can): its points
     then span both objects, and the mesh built from it spans them too (suite 4d seed 9: 20-40 cm deep
     meshes of 7 cm objects). An object's own extent stays put however it moves or turns.
     """
-    areas = masks.reshape(len(masks), -1).sum(axis=1)
-    seen = np.flatnonzero(areas > 0)
-    span = np.zeros(len(masks))
-    for t in seen:
-        pts, _ = backproject(seq[t].depth, camera.K[t], masks[t], stride=ANCHOR_STRIDE)
-        if len(pts) >= 10:
-            c2w = camera.camera_to_world(t)
-            lo, hi = np.percentile(pts @ c2w[:3, :3].T, [5, 95], axis=0)
-            span[t] = float(np.linalg.norm(hi - lo))
-    measured = seen[span[seen] > 0]
+    measured = np.flatnonzero((areas > 0) & (spans > 0))
     if len(measured) < 3:
         return int(np.argmax(areas))
-    steady = measured[span[measured] <= (1.0 + cfg.anchor_extent_tol) * np.median(span[measured])]
+    steady = measured[spans[measured] <= (1.0 + cfg.anchor_extent_tol) * np.median(spans[measured])]
     return int(steady[np.argmax(areas[steady])])
 
 
