@@ -121,6 +121,18 @@ def test_given_masks_are_used_and_small_ones_dropped():
     assert dec.support is not None
 
 
+def test_given_masks_without_a_visible_support_are_named_with_the_camera_up():
+    seq, camera = _film(_spread(), [[200, 30, 30], [30, 180, 30], [30, 30, 200]])
+    masks = np.array([f.mask for f in seq])
+    depth = np.array([f.depth for f in seq])
+    depth[masks == 4] = 0.0  # the slab is not seen: no support plane, the boxes float before nothing
+    masks[masks == 4] = 0
+    given = ArraySequence(np.array([f.color for f in seq]), depth, K=seq.K, masks=masks)
+    dec = decompose(given, camera)
+    assert dec.support is None and dec.given_masks
+    assert len(dec.tracks) == 3 and all(LABEL.match(tr.label) for tr in dec.tracks)
+
+
 def test_tau_area_is_configurable():
     seq, camera = _film(_spread(), [[200, 30, 30], [30, 180, 30], [30, 30, 200]])
     tracks = segment(_without_masks(seq), camera, SegmentConfig(tau_area=10**6))

@@ -632,7 +632,7 @@ def _name_tracks(seq, camera: Camera, masks_list: list[np.ndarray], up: np.ndarr
 
 def _default_up(camera: Camera) -> np.ndarray:
     """Without a support plane, 'up' is the image's up direction (-Y) of the first camera, in world."""
-    return camera.camerato_world(0)[:3, :3] @ np.array([0.0, -1.0, 0.0])
+    return camera.camera_to_world(0)[:3, :3] @ np.array([0.0, -1.0, 0.0])
 
 
 def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, labeller: Callable | None = None
