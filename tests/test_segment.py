@@ -460,16 +460,42 @@ def test_a_can_before_a_bottle_of_a_like_colour_is_its_own_instance():
 def test_the_anchor_is_not_a_frame_where_the_mask_took_in_a_neighbour():
     # a found mask is largest where it swallowed a neighbour (a tube passing before a can): its points span
     # both, and a mesh built from that frame spans them too; the anchor is the largest steady-sized mask
-    from ovow.recon.segment import mask_span, steady_anchor
-
     T = 6
     near, far = _can([0.0, -0.1, 0.05]), _can([0.0, 0.12, 0.05])
     seq, camera = _film([(near[0], _still(near[1][0], T)), (far[0], _still(far[1][0], T))], [[200, 60, 40], [60, 60, 200]],
                         n_frames=T)
-    own = np.stack([f.mask == 2 for f in seq])
-    masks = own.copy()
-    masks[1:3] |= np.stack([f.mask == 1 for f in seq])[1:3]  # two frames merged with the can in front
+    masks = np.stack([f.mask == 2 for f in seq])
+    front = np.stack([f.mask == 1 for f in seq])
+    masks[1:3] |= front[1:3]  # two frames merged with the can in front, whose own track misses them
     assert int(np.argmax(masks.reshape(T, -1).sum(1))) in (1, 2)
+    front_track = {t: front[t] for t in (0, 3, 4, 5)}
+    for tracks in ([{t: masks[t] for t in range(T)}, front_track], [{t: masks[t] for t in range(T)}]):
+        took, anchor, _ = _anchor_of(seq, camera, masks, tracks)
+        assert took[1] > 0.3 and took[2] > 0.3 if len(tracks) == 2 else not took.any()
+        assert anchor not in (1, 2)  # with the front can's track, and on its extent alone without it
+
+
+def _anchor_of(seq, camera, masks, tracks):
+    """(took_in share of the first track, anchor, extent ratios) of full-resolution tracks."""
+    from ovow.recon.segment import mask_span, steady_anchor, took_in
+
+    T = len(seq)
+    cfg = SegmentConfig()
+    took = took_in(tracks, np.array([f.depth for f in seq]), cfg)[0]
     spans = np.array([mask_span(seq[t].depth, camera.K[t], camera.camera_to_world(t), masks[t]) for t in range(T)])
-    anchor = steady_anchor(masks.reshape(T, -1).sum(1), spans, SegmentConfig())
-    assert anchor not in (1, 2)
+    return took, steady_anchor(masks.reshape(T, -1).sum(1), spans, took, cfg), spans / np.median(spans)
+
+
+def test_the_anchor_is_where_an_object_hidden_in_most_frames_is_seen_whole():
+    # a long box hidden at one end by a box in front, which moves off in the last two frames: seen whole it
+    # spans much more than its median (suite 4d seed 7's bracket); the pixels it gains were the front box's,
+    # but nearer: they are revealed, not taken in, and the anchor is a whole view
+    T = 6
+    back = (_box([0.24, 0.05, 0.06]), _still(make_pose(t=[0.0, 0.1, 0.03]), T))
+    front_poses = np.stack([make_pose(t=[0.07 if t < 4 else 0.32, 0.03, 0.08]) for t in range(T)])
+    seq, camera = _film([back, (_box([0.12, 0.05, 0.16]), front_poses)], [[60, 60, 200], [200, 60, 40]], n_frames=T)
+    masks = np.stack([f.mask == 1 for f in seq])
+    front = np.stack([f.mask == 2 for f in seq])
+    took, anchor, ratio = _anchor_of(seq, camera, masks, [{t: masks[t] for t in range(T)}, {t: front[t] for t in range(T)}])
+    assert ratio[4] > 1.25 and ratio[5] > 1.25  # the old extent rule alone left the whole views out
+    assert took.max() < 0.1 and anchor in (4, 5)

@@ -126,9 +126,17 @@ class SegmentConfig:
     #: 2 fragment_gap): the whole object seen as one. A can before a bottle, its track broken off while a
     #: passing tube took it, was joined to the bottle (suite 4d seed 9)
     fragment_cover: float = 0.5
-    #: the anchor (largest mask) is chosen among the frames whose mask spans at most this much more than the
-    #: track's median (world extent of its points): not a frame where the mask took in a neighbour
+    #: the anchor (largest mask) is not a frame where the mask took in a neighbour: one whose points span
+    #: more than this much over the track's median (world extent) while it holds pixels another track held
+    #: in the frames around (took_in_share) ...
     anchor_extent_tol: float = 0.25
+    #: ... or more than this much over the median whatever it holds: an object hidden in most frames spans
+    #: 1.5 times its median where it is seen whole (suite 4d seed 7's bracket), a merge 1.4-3.3 times (seed 9)
+    anchor_extent_tol_alone: float = 1.0
+    #: share of a mask's pixels that another track held, at the same depth, in its took_in_frames frames seen
+    #: nearest: above it the mask took in that neighbour (an occluder moving off reveals pixels farther back)
+    took_in_share: float = 0.1
+    took_in_frames: int = 3
     seed: int = 0  #: RANSAC and subsampling
 
 
@@ -672,14 +680,18 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         return Decomposition([], planes, None, ["no support plane (table, floor) was found in the keyframes"])
     tracker = _Tracker(cfg)
     min_pixels = max(4, cfg.tau_area // (4 * s * s))
+    depths = []  # working-resolution depth per frame, for took_in
     for t in progress(range(T), "segmentation", total=T):
         cam, world, valid, frame = grid(t)
         color = frame.color[::s, ::s]
         labels = frame_components(world, cam, color, valid, planes, support, min_pixels, cfg)
         tracker.update(t, labels, world, lab_colour(color))
+        depths.append(cam[..., 2].astype(np.float32))
     min_frames = max(1, int(np.ceil(cfg.min_frames_share * T)))
     kept, dropped = [], []
-    for j, frames in enumerate(tracker.merged()):
+    candidates = tracker.merged()
+    shares = took_in(candidates, np.array(depths), cfg)
+    for j, frames in enumerate(candidates):
         masks = np.zeros((T, H, W), bool)
         spans = np.zeros(T)
         for t, m in frames.items():
@@ -692,10 +704,10 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         elif len(frames) < min_frames:
             dropped.append(f"candidate {j}: seen in {len(frames)} frame(s) < {min_frames}")
         else:
-            kept.append((masks, spans))
-    names = _name_tracks(seq, camera, [m for m, _ in kept], support.normal, labeller)
-    tracks = [Track(label, masks, desc, steady_anchor(masks.reshape(T, -1).sum(1), spans, cfg))
-              for (label, desc), (masks, spans) in zip(names, kept)]
+            kept.append((masks, spans, shares[j]))
+    names = _name_tracks(seq, camera, [m for m, _, _ in kept], support.normal, labeller)
+    tracks = [Track(label, masks, desc, steady_anchor(masks.reshape(T, -1).sum(1), spans, share, cfg))
+              for (label, desc), (masks, spans, share) in zip(names, kept)]
     return Decomposition(tracks, planes, support, dropped)
 
 
@@ -708,18 +720,55 @@ def mask_span(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, mask: 
     return float(np.linalg.norm(hi - lo))
 
 
-def steady_anchor(areas: np.ndarray, spans: np.ndarray, cfg: SegmentConfig) -> int:
-    """The frame of the largest mask (``areas`` (T,) px) among those whose extent (``spans`` (T,), m,
-    :func:`mask_span`; 0: not measured) exceeds the track's median by at most ``anchor_extent_tol``.
+def took_in(tracks: list[dict[int, np.ndarray]], depths: np.ndarray, cfg: SegmentConfig) -> list[np.ndarray]:
+    """Per track, (T,) the share of its mask in each frame that another track held in the frames around.
+
+    ``tracks``: per track ``{frame: (h, w) bool}`` at working resolution; ``depths`` (T, h, w) m there.
+    A pixel counts where the other track held it in one of its ``took_in_frames`` frames nearest in
+    time, does not hold it now, and the depth there is the same then and now (within the depth-jump
+    threshold): the surface the neighbour showed is still there, inside this mask. Where an occluder
+    moved off, the pixels it held now show what was behind it, farther: they do not count.
+    """
+    T = len(depths)
+    out = [np.zeros(T) for _ in tracks]
+    seen = [np.array(sorted(fr)) for fr in tracks]
+    for a, fa in enumerate(tracks):
+        for t, ma in fa.items():
+            n = int(ma.sum())
+            if n == 0:
+                continue
+            rows, cols = np.nonzero(ma)
+            z = depths[t][rows, cols]
+            held = np.zeros(n, bool)
+            for b, fb in enumerate(tracks):
+                if b == a or not len(seen[b]):
+                    continue
+                now = fb[t][rows, cols] if t in fb else np.zeros(n, bool)
+                for u in seen[b][np.argsort(np.abs(seen[b] - t), kind="stable")[:cfg.took_in_frames]]:
+                    same = np.abs(depths[u][rows, cols] - z) < cfg.jump + cfg.jump_rel * z
+                    held |= fb[int(u)][rows, cols] & ~now & same
+            out[a][t] = held.mean()
+    return out
+
+
+def steady_anchor(areas: np.ndarray, spans: np.ndarray, took: np.ndarray, cfg: SegmentConfig) -> int:
+    """The frame of the largest mask (``areas`` (T,) px) that did not take in a neighbour.
 
     A found mask is largest where it took in a neighbour (a tube passing before a can): its points
     then span both objects, and the mesh built from it spans them too (suite 4d seed 9: 20-40 cm deep
-    meshes of 7 cm objects). An object's own extent stays put however it moves or turns.
+    meshes of 7 cm objects). An object's own extent stays put however it moves or turns, unless it is
+    hidden in most frames: then its whole is seen, and spans more than the median, in a few only. So a
+    frame whose extent (``spans`` (T,) m, :func:`mask_span`; 0: not measured) exceeds the track's median
+    by more than ``anchor_extent_tol`` is left out where it holds another track's pixels (``took``
+    (T,), :func:`took_in`, above ``took_in_share``), and by more than ``anchor_extent_tol_alone`` in any case.
     """
     measured = np.flatnonzero((areas > 0) & (spans > 0))
     if len(measured) < 3:
         return int(np.argmax(areas))
-    steady = measured[spans[measured] <= (1.0 + cfg.anchor_extent_tol) * np.median(spans[measured])]
+    ratio = spans[measured] / np.median(spans[measured])
+    took_some = took[measured] > cfg.took_in_share
+    steady = measured[(ratio <= 1.0 + cfg.anchor_extent_tol)
+                      | (~took_some & (ratio <= 1.0 + cfg.anchor_extent_tol_alone))]
     return int(steady[np.argmax(areas[steady])])
 
 
