@@ -57,7 +57,9 @@ class TrackConfig:
     """Defaults of the tracking stage (lengths in metres)."""
 
     model_points: int = 3000  #: points sampled on the mesh (object frame) to register
-    max_points: int = 1500  #: observed points per frame: masked depth is strided down to about this many
+    #: observed points per frame: masked depth is strided (whole pixels) down to 1-4 times this many. 1500
+    #: tracked no better on suite 4d seeds 0-11 without masks and took 1.5 times as long (BENCHMARKS.md)
+    max_points: int = 750
     mask_erosion_px: int = 2  #: masks are eroded first (edge pixels mix object and background depth)
     corr_coarse: float = 0.03  #: ICP correspondence distance, first pass (absorbs the prediction error)
     corr_fine: float = 0.008  #: ICP correspondence distance, second pass; fitness and rmse are measured with it
@@ -72,7 +74,10 @@ class TrackConfig:
     colour_geometric: float = 0.968  #: colour ICP's weight of the geometric term (Open3D's default; 1 - it goes to colour)
     colour_iterations: int = 20  #: most coloured-ICP iterations
     colour_max_turn_deg: float = 10.0  #: a coloured-ICP step turning more than this is a slip to another texture period and is dropped
-    min_texture: float = 0.04  #: colour ICP runs only on models whose vertex luminance varies at least this much (std, 0-1)
+    #: colour ICP runs only on models whose vertex luminance varies at least this much (std, 0-1): red and white
+    #: stripes (0.26) pin a spin; two shades of one colour and their shading (0.08-0.18, suite 4d's checkers)
+    #: pull it a texture period off more than they pin it (0.04 there: stable 75 -> 92 % without, 27 % faster)
+    min_texture: float = 0.2
     silhouette_weight: float = 0.3  #: weight of the mask-outline term against the depth term in the last refinement (0: off)
     silhouette_iterations: int = 2  #: renderings of that refinement (each pairs points and finds the outline anew)
     silhouette_steps: int = 3  #: most Gauss-Newton steps per rendering
