@@ -425,8 +425,8 @@ class _Tracker:
                 dist[i, j] = np.linalg.norm(cp.mean(0) - pred.mean(0))
                 if dist[i, j] > 0.5:
                     continue  # far apart: skip the KD-tree queries
-                near_c[i, j] = (tree.query(cp, distance_upper_bound=r)[0] < r).mean()
-                near_t[i, j] = (cKDTree(cp).query(pred, distance_upper_bound=r)[0] < r).mean()
+                near_c[i, j] = _covered(cp, tree, r)
+                near_t[i, j] = _covered(pred, cKDTree(cp), r)
         return ids, comps, near_c, near_t, dist
 
     def _predicted(self, j: int, t: int) -> np.ndarray:
@@ -508,9 +508,7 @@ class _Tracker:
         if hidden_long:
             # hidden longer than max_gap (a passing object took it meanwhile): it continues only where it was,
             # its first view and the group's last one covering each other
-            return bool(min((cKDTree(before).query(first_pts, k=1, distance_upper_bound=r)[0] < r).mean(),
-                            (cKDTree(first_pts).query(before, k=1, distance_upper_bound=r)[0] < r).mean())
-                        >= cfg.fragment_cover)
+            return min(_covered(first_pts, cKDTree(before), r), _covered(before, cKDTree(first_pts), r)) >= cfg.fragment_cover
         return bool(cKDTree(before).query(first_pts, k=1)[0].min() < r)
 
     def merged(self) -> list[dict[int, np.ndarray]]:
@@ -602,8 +600,13 @@ class _Tracker:
         if not pairs:
             return True
         r = 2 * cfg.fragment_gap
-        cover = [(cKDTree(sa[t]).query(sb[ref], k=1, distance_upper_bound=r)[0] < r).mean() for t, ref in pairs]
+        cover = [_covered(sb[ref], cKDTree(sa[t]), r) for t, ref in pairs]
         return float(np.median(cover)) >= cfg.fragment_cover
+
+
+def _covered(points: np.ndarray, tree, r: float) -> float:
+    """Share of ``points`` (N, 3) within ``r`` of the points of ``tree`` (a scipy cKDTree)."""
+    return float((tree.query(points, distance_upper_bound=r)[0] < r).mean())
 
 
 def _upsample(mask: np.ndarray, stride: int, depth: np.ndarray, cfg: SegmentConfig) -> np.ndarray:
