@@ -64,6 +64,29 @@ def test_side_by_side_objects_each_give_up_half():
     np.testing.assert_allclose(out[1].poses, b.poses)  # the mover keeps its motion
 
 
+def _top(lo, hi, z, step=0.002):
+    """Seen points of a top face over ``lo``..``hi`` (x, y) at height ``z``."""
+    x, y = np.meshgrid(np.arange(lo[0], hi[0], step), np.arange(lo[1], hi[1], step))
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
+
+
+def test_shared_volume_under_one_objects_seen_surface_goes_to_it():
+    a = _box("bowl_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
+    b = _box("cone_1", (0.1, 0.1, 0.08), (0.08, 0.01, 0.04))
+    # the camera saw all of the cone's top, over the shared block; of the bowl only the half away from the cone:
+    # its far side (the shared block) is its filled-in back, reaching into the cone's hidden foot
+    seen = {"bowl_0": _top((-0.05, -0.05), (0.0, 0.05), 0.1), "cone_1": _top((0.03, -0.04), (0.13, 0.06), 0.08)}
+    out, notes = resolve_overlaps([a, b], Ground(), seen=seen)
+    assert len(notes) == 1 and "bowl_0 cut by cone_1" in notes[0] and "100 % under cone_1" in notes[0], notes
+    assert out[1] is b
+    assert out[0].mesh.volume == pytest.approx(a.mesh.volume - 0.02 * 0.09 * 0.08, rel=1e-5)
+    assert out[0].mesh.watertight and out[0].mesh.vertex_colors is not None
+    # both tops seen over the shared block: neither is more trustworthy, the block is split
+    seen["bowl_0"] = _top((-0.05, -0.05), (0.05, 0.05), 0.1)
+    out, notes = resolve_overlaps([a, b], Ground(), seen=seen)
+    assert len(notes) == 1 and "split" in notes[0] and "under their seen surfaces" in notes[0], notes
+
+
 def test_the_split_is_the_same_in_any_world_frame():
     a = _box("box_0", (0.1, 0.1, 0.1), (0, 0, 0.05))
     b = _box("box_1", (0.1, 0.1, 0.1), (0.085, 0.0, 0.05))

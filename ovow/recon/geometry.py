@@ -39,6 +39,27 @@ def horizontal_basis(up: np.ndarray) -> np.ndarray:
     return np.stack([a, np.cross(up, a)])
 
 
+def under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) bool: ``points`` straight below the seen points (their columns along ``up``, a voxel wide,
+    small gaps closed) and no higher than the highest seen point. Not their convex outline: a
+    dumbbell's bar does not make the space under it a column of the object."""
+    from scipy import ndimage
+
+    basis = horizontal_basis(up).T
+    uv_seen, uv = seen @ basis, points @ basis.astype(points.dtype)
+    lo = uv_seen.min(axis=0) - 2 * voxel
+    cells = np.floor((uv_seen - lo) / voxel).astype(np.int64)
+    shape = tuple(cells.max(axis=0) + 3)
+    foot = np.zeros(shape, bool)
+    foot[cells[:, 0], cells[:, 1]] = True
+    foot = ndimage.binary_dilation(ndimage.binary_closing(foot, iterations=3), iterations=1)
+    ij = np.floor((uv - lo) / voxel).astype(np.int64)
+    ok = np.all((ij >= 0) & (ij < np.array(shape)), axis=1)
+    under = np.zeros(len(points), bool)
+    under[ok] = foot[ij[ok, 0], ij[ok, 1]]
+    return under & (points @ up.astype(points.dtype) <= float(np.max(seen @ up)))
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None, *, stride: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points of the valid pixels of a depth map (paper eq. 3).

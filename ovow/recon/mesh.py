@@ -45,7 +45,7 @@ import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
 from ovow.recon.completion import complete
-from ovow.recon.geometry import backproject, depth_edges, horizontal_basis, project, transform
+from ovow.recon.geometry import backproject, depth_edges, project, transform, under_seen
 from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
 
@@ -196,6 +196,15 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     if not mesh.watertight:  # _surface guarantees it; this guards the invariant other stages rely on
         raise ReconstructionError("mesh stage produced a non-watertight mesh; please report this input")
     return mesh, ref_to_world @ make_pose(t=center)
+
+
+def seen_surface(seq, camera: Camera, masks: np.ndarray, anchor: int, *, others: np.ndarray | None = None,
+                 config: MeshConfig = MeshConfig()) -> np.ndarray:
+    """(N, 3) world points of the object's surface seen at ``anchor``: the depth inside its mask, less the
+    ring along other instances' masks that :func:`reconstruct_mesh` does not trust either."""
+    core = _CoreMasks(np.asarray(masks, bool), others, config.boundary_ring_px)
+    pts, _ = backproject(seq[anchor].depth, camera.K[anchor], core[anchor])
+    return transform(pts, camera.camera_to_world(anchor))
 
 
 # --------------------------------------------------------------------------- inputs and views
@@ -438,7 +447,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
             config.foot_occluder_voxels * grid.voxel):
         # what rests on the support stands on its own footprint: hidden space straight below the seen
         # surface is ours too, though it projects outside the mask (a can's foot behind a vase)
-        admitted[behind] |= _under_seen(seen_pts[behind], anchor_pts, up, grid.voxel)
+        admitted[behind] |= under_seen(seen_pts[behind], anchor_pts, up, grid.voxel)
     held = np.zeros(len(r), bool)
     if not config.soft_template:
         lateral = _across_view(anchor_pts, up, invert_se3(ref_to_cam[anchor])[:3, 3])
@@ -451,7 +460,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
             # slab lying across us
             u_seen, u = anchor_pts @ lateral, seen_pts @ lateral.astype(np.float32)
             held = behind & below_top & (u >= u_seen.min()) & (u <= u_seen.max())
-            held[held] = _under_seen(seen_pts[held], on_top, up, grid.voxel)
+            held[held] = under_seen(seen_pts[held], on_top, up, grid.voxel)
             log.debug("something rests on the object: %d hidden voxels under it are held up", int(held.sum()))
             admitted |= held
     # outside our own mask (hidden by another object, or in the dilation ring next to one) and along a
@@ -527,27 +536,6 @@ def _foot_hidden_in_front(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, re
     height = transform(pts, invert_se3(ref_to_cam)) @ up + plane_d
     bottom = float(np.percentile(seen @ up + plane_d, 2))
     return float(np.median(height)) > bottom + rise
-
-
-def _under_seen(points: np.ndarray, seen: np.ndarray, up: np.ndarray, voxel: float) -> np.ndarray:
-    """(N,) bool: ``points`` straight below the seen points (their columns along ``up``, a voxel wide,
-    small gaps closed) and no higher than the highest seen point. Not their convex outline: a
-    dumbbell's bar does not make the space under it a column of the object."""
-    from scipy import ndimage
-
-    basis = horizontal_basis(up).T
-    uv_seen, uv = seen @ basis, points @ basis.astype(points.dtype)
-    lo = uv_seen.min(axis=0) - 2 * voxel
-    cells = np.floor((uv_seen - lo) / voxel).astype(np.int64)
-    shape = tuple(cells.max(axis=0) + 3)
-    foot = np.zeros(shape, bool)
-    foot[cells[:, 0], cells[:, 1]] = True
-    foot = ndimage.binary_dilation(ndimage.binary_closing(foot, iterations=3), iterations=1)
-    ij = np.floor((uv - lo) / voxel).astype(np.int64)
-    ok = np.all((ij >= 0) & (ij < np.array(shape)), axis=1)
-    under = np.zeros(len(points), bool)
-    under[ok] = foot[ij[ok, 0], ij[ok, 1]]
-    return under & (points @ up.astype(points.dtype) <= float(np.max(seen @ up)))
 
 
 def _across_view(seen: np.ndarray, up: np.ndarray, eye: np.ndarray) -> np.ndarray:

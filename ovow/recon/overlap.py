@@ -13,6 +13,11 @@ and a simulator then pushes them apart violently. The shared volume ``I = A & B`
   gravity axis and covers most of that object's footprint (an upper object filled down
   to the floor through the one it stands on). Tops, not bottoms, decide which is upper:
   such an upper object has the same bottom as the one it stands on.
+- **under a seen surface** (side by side, when the objects' seen surfaces are given): what the
+  camera saw of an object stands on a column of that object (objects rest on their support), so
+  when one object's seen surface stands over most of ``I`` and the other's over little of it, the
+  first keeps ``I`` and the other becomes ``it - first``: a cone behind a bowl keeps the foot the
+  bowl's filled-in back reached into.
 - **side by side** (otherwise): each object's face towards the other is hidden from the
   camera (by the other object) and was filled in, so neither completion is more
   trustworthy. ``I`` is split by the upright plane through its centre across its
@@ -40,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.errors import require
-from ovow.recon.geometry import horizontal_basis
+from ovow.recon.geometry import horizontal_basis, under_seen
 from ovow.scene import Ground, Instance, Mesh, Motion
 from ovow.solids import intersection
 
@@ -63,6 +68,16 @@ class OverlapConfig:
     stacked_cover: float = 0.8
     #: directions searched for the thinnest extent of ``I``
     n_directions: int = 256
+    #: side by side, an object whose seen surface stands over at least this share of ``I`` (straight above
+    #: it, :func:`~ovow.recon.geometry.under_seen`) ...
+    owned_share: float = 0.5
+    #: ... while the other's stands over at most this share keeps all of ``I``: suite 4d seed 5 (no masks), a cone
+    #: behind a bowl stands over 70 % of the 36 cm^3 they share, the bowl over 9 % (95 % of it is the true cone's)
+    owned_other_max: float = 0.2
+    #: column width (m) of the seen-surface test, and the spacing floor of the samples of ``I``
+    owned_cell: float = 0.003
+    #: samples of ``I``'s bounding box at most
+    owned_samples: int = 30_000
 
 
 def _world(inst: Instance) -> np.ndarray:
@@ -157,6 +172,34 @@ def _stacked(wi: np.ndarray, wj: np.ndarray, shared_points: np.ndarray, up: np.n
     return _footprint(shared_points, up) >= config.stacked_cover * _footprint(w_upper, up)
 
 
+def _under_seen_shares(shared, seen: tuple[np.ndarray | None, np.ndarray | None], up: np.ndarray,
+                       config: OverlapConfig) -> tuple[float, float] | None:
+    """Shares of the shared volume (manifold) straight below each object's seen surface (world points at
+    the first frame), or None when either was not given."""
+    if any(s is None or len(s) == 0 for s in seen):
+        return None
+    import trimesh
+
+    mesh = shared.to_mesh()
+    tm = trimesh.Trimesh(np.asarray(mesh.vert_properties, np.float64)[:, :3], np.asarray(mesh.tri_verts), process=False)
+    lo, hi = tm.bounds
+    step = max(config.owned_cell / 2, float(np.prod(hi - lo) / config.owned_samples) ** (1 / 3))
+    axes = [np.arange(a + step / 2, b, step) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    inside = grid[tm.contains(grid)] if len(grid) else grid
+    if len(inside) == 0:
+        return None
+    return tuple(float(under_seen(inside, s, up, config.owned_cell).mean()) for s in seen)
+
+
+def _owner(shares: tuple[float, float], config: OverlapConfig) -> int | None:
+    """0 or 1: the object whose seen surface stands over the shared volume (``shares``), or None."""
+    for k in (0, 1):
+        if shares[k] >= config.owned_share and shares[1 - k] <= config.owned_other_max:
+            return k
+    return None
+
+
 def _split(manifold3d, a: Instance, b: Instance, ma, mb, points: np.ndarray, direction: np.ndarray, up: np.ndarray):
     """Both objects cut by the upright plane across ``direction`` through the centre of the shared volume.
 
@@ -175,13 +218,17 @@ def _split(manifold3d, a: Instance, b: Instance, ma, mb, points: np.ndarray, dir
 
 
 def resolve_overlaps(
-    instances: list[Instance], support: Ground | None, config: OverlapConfig | None = None
+    instances: list[Instance], support: Ground | None, config: OverlapConfig | None = None, *,
+    seen: dict[str, np.ndarray] | None = None,
 ) -> tuple[list[Instance], list[str]]:
     """Rigid and static instances with shared volume at the first frame, made to touch instead.
 
-    Returns the new instance list (same order) and a note per change made or refused.
+    ``seen`` maps labels to (N, 3) world points of each object's seen surface at the first frame; side by
+    side, shared volume mostly under one object's seen surface goes to it. Returns the new instance list
+    (same order) and a note per change made or refused.
     Deformables keep their mesh; a solid object sharing volume with one at the first frame is cut by it.
     """
+    seen = seen or {}
     config = config or OverlapConfig()
     manifold3d = require("manifold3d", "overlap removal")
     up = np.array([0.0, 0.0, 1.0]) if support is None else support.normal
@@ -206,13 +253,25 @@ def resolve_overlaps(
                 out[upper] = cut
                 notes.append(f"{out[upper].label} cut by {out[lower].label} ({volume * 1e6:.0f} cm^3 shared, stacked)")
                 continue
+            shares = _under_seen_shares(shared, (seen.get(label_i), seen.get(label_j)), up, config)
+            owner = None if shares is None else _owner(shares, config)
+            if owner is not None:
+                keep, lose = (i, j) if owner == 0 else (j, i)
+                cut = _instance_from(out[lose], (mi if lose == i else mj) - (mj if lose == i else mi))
+                if cut is not None:
+                    out[lose] = cut
+                    notes.append(f"{out[lose].label} cut by {out[keep].label} ({volume * 1e6:.0f} cm^3 shared, "
+                                 f"{100 * shares[owner]:.0f} % under {out[keep].label}'s seen surface, "
+                                 f"{100 * shares[1 - owner]:.0f} % under {out[lose].label}'s)")
+                    continue
             direction = thinnest_direction(points, horizontal_directions(config.n_directions, up))
             new_i, new_j = _split(manifold3d, out[i], out[j], mi, mj, points, direction, up)
             if new_i is None or new_j is None:
                 notes.append(f"{label_i} and {label_j} share {volume * 1e6:.0f} cm^3; the split failed, left as is")
                 continue
             out[i], out[j] = new_i, new_j
-            notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side)")
+            under = "" if shares is None else f"; {100 * shares[0]:.0f} / {100 * shares[1]:.0f} % under their seen surfaces"
+            notes.append(f"{label_i} and {label_j} split ({volume * 1e6:.0f} cm^3 shared, side by side{under})")
     out, deformable_notes = cut_by_deformables(out, config)
     return out, notes + deformable_notes
 

@@ -39,7 +39,8 @@ from ovow.progress import progress, stage
 from ovow.recon.backends import default_backends, get_backend
 from ovow.recon.cache import InputHasher, SceneCache, cache_root, jsonable, stage_key
 from ovow.recon.camera import CameraConfig, CameraResult
-from ovow.recon.mesh import MeshConfig
+from ovow.recon.geometry import transform
+from ovow.recon.mesh import MeshConfig, seen_surface
 from ovow.recon.motion import MotionConfig, measure_motion, rigid_fit_residual
 from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
@@ -440,24 +441,28 @@ def _run_stages(seq: _MemorySequence, config: ReconConfig, names: dict[str, str]
 
     def build(job):
         tr, sup = job
+        others = None if covered is None else covered > tr.masks
         try:
-            return _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support,
-                                   others=None if covered is None else covered > tr.masks)
+            inst, rec = _build_instance(tr, seq, camera, sup, fns, config, timings, ground=support, others=others)
         except ReconstructionError as exc:
             return exc
+        # what the anchor saw of it, at the first frame: the overlap stage gives shared volume under it to it
+        seen = seen_surface(seq, camera, tr.masks, tr.anchor, others=others, config=config.mesh)
+        return inst, rec, transform(seen, inst.poses[0] @ invert_se3(inst.poses[tr.anchor]))
 
     with ThreadPoolExecutor(max(1, config.workers)) as pool:
         built = list(progress(pool.map(build, zip(dec.tracks, supports)), "objects", total=len(dec.tracks)))
+    seen = {}
     for tr, sup, result in zip(dec.tracks, supports, built):  # in the tracks' order, whatever finished first
         if isinstance(result, ReconstructionError):
             warnings.append(f"{tr.label}: dropped, {result}")
             continue
-        inst, rec = result
+        inst, rec, seen[tr.label] = result
         rec["stacked"] = sup is not support
         instances.append(inst)
         records[tr.label] = rec
     with stage("overlaps") as st:
-        instances, overlap_notes = resolve_overlaps(instances, support)
+        instances, overlap_notes = resolve_overlaps(instances, support, seen=seen)
     timings["overlaps"] = st.seconds
     if not instances:
         warnings.append("no objects found: the scene has zero instances (is anything standing on a visible "
