@@ -244,6 +244,24 @@ def test_neighbours_seen_apart_in_every_frame_stay_two():
     assert len(tr.merged()) == 2
 
 
+def test_far_pieces_seen_as_one_later_are_joined():
+    # a dumbbell's two weights, 15 cm apart: its bar is unseen in frames 0-4 (two tracks), seen from frame 5 on
+    # (one component, given to the first weight's track)
+    rng = np.random.default_rng(3)
+    weight = lambda x: rng.uniform([x, 0, 0], [x + 0.04, 0.08, 0.08], (100, 3))  # noqa: E731
+    bar = lambda: rng.uniform([0.04, 0.035, 0.035], [0.19, 0.045, 0.045], (40, 3))  # noqa: E731
+    first = {t: (weight(0.0) if t < 5 else np.concatenate([weight(0.0), bar(), weight(0.19)])) for t in range(12)}
+    second = {t: weight(0.19) for t in range(5)}
+    tr = _tracker_with([(first, [50, 20, 10]), (second, [51, 20, 10])])
+    assert len(tr.merged()) == 1
+    # the same far apart but never seen as one: two objects whose second track ended (it left the view)
+    alone = {t: weight(0.0) for t in range(12)}
+    assert len(_tracker_with([(alone, [50, 20, 10]), (second, [51, 20, 10])]).merged()) == 2
+    # seen as one later, but not keeping their distance while seen apart: a mover passing a neighbour
+    passing = {t: weight(0.19 + 0.006 * t) for t in range(5)}
+    assert len(_tracker_with([(first, [50, 20, 10]), (passing, [51, 20, 10])]).merged()) == 2
+
+
 def test_pieces_of_a_turning_object_are_joined():
     # two parts of one object turning about the vertical: their offset turns, their distance stays
     rng = np.random.default_rng(2)

@@ -127,6 +127,12 @@ class SegmentConfig:
     #: 2 fragment_gap): the whole object seen as one. A can before a bottle, its track broken off while a
     #: passing tube took it, was joined to the bottle (suite 4d seed 9)
     fragment_cover: float = 0.5
+    #: m: pieces farther apart than fragment_join_gap, up to this, are one object when they keep their distance
+    #: within fragment_rigid_steady and one of them, seen alone next to a frame where both are, covers where the
+    #: other was: the whole object was seen as one component. A dumbbell's two weights, its bar unseen in
+    #: frames 0-28, 15 cm apart, 1 mm of spread, seen whole from frame 29 on (suite 4d seed 9)
+    fragment_bridge_gap: float = 0.2
+    fragment_rigid_steady: float = 0.005
     #: the anchor (largest mask) is not a frame where the mask took in a neighbour: one whose points span
     #: more than this much over the track's median (world extent) while it holds pixels another track held
     #: in the frames around (took_in_share) ...
@@ -538,7 +544,9 @@ class _Tracker:
         Two pieces of one object have its colour, touch wherever both are seen, keep their
         distance (they move as one) and are often seen as one component, so they are seen
         *apart* in only some of their frames (``fragment_covisible``). Two objects side by
-        side are seen apart in every frame and stay two.
+        side are seen apart in every frame and stay two. Pieces further apart than a crease
+        line (``fragment_join_gap``: a dumbbell's weights, its bar unseen) join only when
+        they keep their distance to a few millimetres and were seen as one component.
         """
         from scipy.spatial import cKDTree
 
@@ -565,12 +573,16 @@ class _Tracker:
                         continue
                     if np.linalg.norm(ca - cb) >= cfg.colour_split_delta:
                         continue
-                    gaps = [cKDTree(sa[t]).query(sb[t], k=1)[0].min() for t in both]
+                    gap = max(cKDTree(sa[t]).query(sb[t], k=1)[0].min() for t in both)
                     # rigid motion keeps the distance between two parts' centroids, not their offset (it turns)
                     apart = np.array([np.linalg.norm(sa[t].mean(0) - sb[t].mean(0)) for t in both])
-                    if max(gaps) > cfg.fragment_join_gap or apart.std() > cfg.fragment_steady:
+                    far = gap > cfg.fragment_join_gap
+                    if gap > cfg.fragment_bridge_gap or apart.std() > (cfg.fragment_rigid_steady if far
+                                                                      else cfg.fragment_steady):
                         continue
-                    if not self._seen_whole(sa, sb, both) or not self._seen_whole(sb, sa, both):
+                    whole = (self._seen_whole(sa, sb, both), self._seen_whole(sb, sa, both))
+                    # far apart, they must have been seen as one (not only never seen otherwise)
+                    if False in whole or (far and whole == (None, None)):
                         continue
                     groups[a] += groups.pop(b)
                     infos[a] = info(groups[a])
@@ -581,15 +593,15 @@ class _Tracker:
                     break
         return groups
 
-    def _seen_whole(self, sa: dict[int, np.ndarray], sb: dict[int, np.ndarray], both: list[int]) -> bool:
+    def _seen_whole(self, sa: dict[int, np.ndarray], sb: dict[int, np.ndarray], both: list[int]) -> bool | None:
         """Whether piece ``a``, where seen without piece ``b``, covers where ``b`` was (the whole object seen
         as one component, given to ``a``): pieces of one object are; a neighbour whose own track broke off
         for a while (hidden, or taken by a passing object) is not, and stays apart.
 
         ``sa``, ``sb``: per-frame world samples of the two; ``both``: the frames where both are seen.
         The frames of ``a`` alone nearest to one where both are seen (within ``handover`` + 1: a mover
-        has not gone far) are compared with ``b``'s samples of that frame. No such frame: nothing
-        says otherwise.
+        has not gone far) are compared with ``b``'s samples of that frame. No such frame: None, nothing
+        says either way.
         """
         from scipy.spatial import cKDTree
 
@@ -598,7 +610,7 @@ class _Tracker:
         pairs = [(t, int(both_arr[np.argmin(np.abs(both_arr - t))])) for t in sorted(set(sa) - set(sb))]
         pairs = [(t, ref) for t, ref in pairs if abs(t - ref) <= cfg.handover + 1]
         if not pairs:
-            return True
+            return None
         r = 2 * cfg.fragment_gap
         cover = [_covered(sb[ref], cKDTree(sa[t]), r) for t, ref in pairs]
         return float(np.median(cover)) >= cfg.fragment_cover
