@@ -79,7 +79,11 @@ def test_shared_volume_under_one_objects_seen_surface_goes_to_it():
     out, notes = resolve_overlaps([a, b], Ground(), seen=seen)
     assert len(notes) == 1 and "bowl_0 cut by cone_1" in notes[0] and "100 % under cone_1" in notes[0], notes
     assert out[1] is b
-    assert out[0].mesh.volume == pytest.approx(a.mesh.volume - 0.02 * 0.09 * 0.08, rel=1e-5)
+    # the bowl loses the shared block and its 2 cm lip above it (which the cone would be stacked under); the
+    # lip is cut over the samples of the block, a millimetre inside its sides
+    assert out[0].mesh.volume == pytest.approx(a.mesh.volume - 0.02 * 0.09 * 0.10, rel=1e-2)
+    w = out[0].world_vertices(0)
+    assert not ((w[:, 0] > 0.032) & (w[:, 1] > -0.038) & (w[:, 1] < 0.048)).any()  # nothing left over the block
     assert out[0].mesh.watertight and out[0].mesh.vertex_colors is not None
     # both tops seen over the shared block: neither is more trustworthy, the block is split
     seen["bowl_0"] = _top((-0.05, -0.05), (0.05, 0.05), 0.1)

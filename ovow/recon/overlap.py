@@ -172,10 +172,10 @@ def _stacked(wi: np.ndarray, wj: np.ndarray, shared_points: np.ndarray, up: np.n
     return _footprint(shared_points, up) >= config.stacked_cover * _footprint(w_upper, up)
 
 
-def _under_seen_shares(shared, seen: tuple[np.ndarray | None, np.ndarray | None], up: np.ndarray,
-                       config: OverlapConfig) -> tuple[float, float] | None:
-    """Shares of the shared volume (manifold) straight below each object's seen surface (world points at
-    the first frame), or None when either was not given."""
+def _under_seen(shared, seen: tuple[np.ndarray | None, np.ndarray | None], up: np.ndarray, config: OverlapConfig
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Samples (S, 3) inside the shared volume (a manifold) and (2, S) bool: which lie straight below each
+    object's seen surface (world points at the first frame); None when either was not given."""
     if any(s is None or len(s) == 0 for s in seen):
         return None
     import trimesh
@@ -189,7 +189,7 @@ def _under_seen_shares(shared, seen: tuple[np.ndarray | None, np.ndarray | None]
     inside = grid[tm.contains(grid)] if len(grid) else grid
     if len(inside) == 0:
         return None
-    return tuple(float(under_seen(inside, s, up, config.owned_cell).mean()) for s in seen)
+    return inside, np.stack([under_seen(inside, s, up, config.owned_cell) for s in seen])
 
 
 def _owner(shares: tuple[float, float], config: OverlapConfig) -> int | None:
@@ -253,11 +253,20 @@ def resolve_overlaps(
                 out[upper] = cut
                 notes.append(f"{out[upper].label} cut by {out[lower].label} ({volume * 1e6:.0f} cm^3 shared, stacked)")
                 continue
-            shares = _under_seen_shares(shared, (seen.get(label_i), seen.get(label_j)), up, config)
+            over = _under_seen(shared, (seen.get(label_i), seen.get(label_j)), up, config)
+            shares = None if over is None else tuple(float(x.mean()) for x in over[1])
             owner = None if shares is None else _owner(shares, config)
             if owner is not None:
                 keep, lose = (i, j) if owner == 0 else (j, i)
-                cut = _instance_from(out[lose], (mi if lose == i else mj) - (mj if lose == i else mi))
+                m_keep, m_lose = (mi, mj) if keep == i else (mj, mi)
+                # ... and what of the other hangs over it, where the other's own seen surface does not stand
+                # (the bowl's filled-in back over the cone's foot: the cone would be stacked on it)
+                free = over[0][~over[1][1 - owner]]
+                if len(free) >= 4:
+                    reach = float(np.ptp(np.concatenate([wi, wj]) @ up)) + 1.0
+                    m_lose = m_lose - manifold3d.Manifold.hull_points(
+                        np.concatenate([free + reach * up, free - reach * up]).tolist())
+                cut = _instance_from(out[lose], m_lose - m_keep)
                 if cut is not None:
                     out[lose] = cut
                     notes.append(f"{out[lose].label} cut by {out[keep].label} ({volume * 1e6:.0f} cm^3 shared, "
