@@ -225,3 +225,21 @@ def test_a_foot_hidden_behind_a_nearer_object_is_filled_down_to_the_support():
     assert transform(cut.vertices, cut_pose)[:, 2].min() > 0.02  # the box hides the can's lower part
     iou, iou_cut = _iou(mesh, pose, can), _iou(cut, cut_pose, can)
     assert iou > 0.8 and iou > iou_cut + 0.15, (iou, iou_cut)
+
+
+def test_a_thin_walled_bowl_finds_its_half_turn_axis(monkeypatch):
+    """A bowl's 5 mm wall turned about an axis a centimetre off lands outside the hidden space, so the
+    half-turn search must not step over the axis. Seen from 45 deg, with first candidates a fifth of the
+    object apart (no cap on the step), the axis found was off and the filled-in back doubled the bowl."""
+    import ovow.recon.completion as completion
+    from ovow.synth.assets import _bowl
+
+    m = _bowl(np.random.default_rng(1))
+    bowl = Mesh(np.asarray(m.vertices), np.asarray(m.faces))
+    camera = _camera(target=(0.0, 0.0, 0.03), distance=0.5, elevation=45.0)
+    seq, masks = _view([bowl], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    monkeypatch.setattr(completion, "_AXIS_COARSE_VOXELS", np.inf)
+    wide, wide_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    iou, iou_wide = _iou(mesh, pose, bowl), _iou(wide, wide_pose, bowl)
+    assert iou > 0.6 and iou > iou_wide + 0.3, (iou, iou_wide)  # measured 0.65 / 0.20

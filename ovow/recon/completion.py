@@ -55,6 +55,13 @@ _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
 _FAR_WALL_COS = -0.5
 #: height slabs of the revolution-axis fit (each its own radius)
 _REVOLUTION_SLABS = 8
+#: voxels between the half-turn search's first candidates at most: a thin wall turned about an axis a
+#: centimetre off lands outside ``H``, so a coarser grid can miss the axis altogether (suite 4d seed 4's
+#: bowl, GT masks: a fifth of the object's extent apart, the best axis was 4 cm off, 60 % of the turned
+#: surface outside ``H`` against 1 % at the true axis; Obj-IoU 0.47 -> 0.74 at 3 voxels)
+_AXIS_COARSE_VOXELS = 3
+#: candidate axes scored at once (memory: batch x probe points x 3 floats)
+_AXIS_BATCH = 64
 
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
@@ -125,13 +132,15 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
     then least kept volume of the ``H`` probe ``probe_h``."""
 
     def scores(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Violation and kept fractions (C,) for candidate axis points (C, 3), in one batch."""
-        out = []
-        for probe, table in ((probe_s, tolerant), (probe_h, occ)):
-            rel = probe[None] - axes[:, None]  # (C, P, 3)
-            turned = axes[:, None] + 2 * (rel @ up)[..., None] * up - rel
-            flat, inside = grid.lookup(turned.reshape(-1, 3))
-            out.append((inside & table[flat]).reshape(len(axes), -1).mean(axis=1))
+        """Violation and kept fractions (C,) for candidate axis points (C, 3), in batches."""
+        out = np.zeros((2, len(axes)))
+        for k in range(0, len(axes), _AXIS_BATCH):
+            batch = axes[k:k + _AXIS_BATCH]
+            for row, (probe, table) in enumerate(((probe_s, tolerant), (probe_h, occ))):
+                rel = probe[None] - batch[:, None]  # (C, P, 3)
+                turned = batch[:, None] + 2 * (rel @ up)[..., None] * up - rel
+                flat, inside = grid.lookup(turned.reshape(-1, 3))
+                out[row, k:k + len(batch)] = (inside & table[flat]).reshape(len(batch), -1).mean(axis=1)
         return 1.0 - out[0], out[1]
 
     # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
@@ -139,7 +148,8 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
     span = 0.5 * float(np.ptp(probe_h @ np.stack([a, b], axis=1), axis=0).max())
     best = probe_s.mean(axis=0)
     floor = None
-    for step, count in ((max(span / 5, grid.voxel), 5), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
+    coarse = min(max(span / 5, grid.voxel), _AXIS_COARSE_VOXELS * grid.voxel)
+    for step, count in ((coarse, int(np.ceil(span / coarse))), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
         offsets = step * np.arange(-count, count + 1)
         da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
         axes = best + da[:, None] * a + db[:, None] * b
