@@ -107,6 +107,7 @@ class MotionEvidence:
     rotation_deg: float  #: deg, robust rotation from the anchor pose
     rmse: float  #: m, median rigid-fit residual over the tracked frames
     frames_used: int
+    moved: bool = False  #: the posed surface moved (whatever the class: a deformable may move too)
 
 
 def measure_motion(
@@ -184,7 +185,7 @@ def measure_motion(
         motion = Motion.DEFORMABLE
     else:
         motion = Motion.RIGID
-    return MotionEvidence(motion, translation, rotation, median_rmse, int(used.sum()))
+    return MotionEvidence(motion, translation, rotation, median_rmse, int(used.sum()), bool(moving))
 
 
 def _surface_shifts(vertices: np.ndarray, rel: np.ndarray) -> np.ndarray:

@@ -285,14 +285,31 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     motion = evidence.motion
     vertices = None
     poses = result.poses
+    refused = None
+    if motion != Motion.STATIC and evidence.moved and config.refuse_rigid and len(seq) > 1:
+        # the first mesh saw the mover from the anchor only; its tracked poses let every frame add a side
+        try:
+            mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
+                                 poses_world=result.poses, others=others, config=config.mesh)
+            refused = mesh2, result.poses @ (invert_se3(result.poses[anchor]) @ pose2)
+        except ReconstructionError:
+            if motion == Motion.RIGID:
+                raise
+        if refused is not None and motion == Motion.DEFORMABLE:
+            # a turning rigid object's one-view mesh holds filled-in space the camera later sees through (a
+            # dumbbell's, between its weights: suite 4d seed 9); the mesh of all views fits every frame
+            # unless the object changed shape, which carves it where the frames disagree
+            mesh2, poses2 = refused
+            shape2 = timed("motion", rigid_fit_residual, seq, camera, masks, mesh2.vertices, mesh2.faces, poses2,
+                           config.motion)
+            evidence2 = timed("motion", measure_motion, poses2, result.rmse, anchor=anchor, fitness=result.fitness,
+                              extent=extent, vertices=mesh2.vertices, shape_residual=shape2, config=config.motion)
+            if evidence2.motion == Motion.RIGID:
+                motion, evidence = Motion.RIGID, evidence2
     if motion == Motion.STATIC:
         poses = lock_static(result.poses, anchor)
-    elif motion == Motion.RIGID and config.refuse_rigid and len(seq) > 1:
-        # the first mesh saw the mover from the anchor only; its tracked poses let every frame add a side
-        mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
-                             poses_world=result.poses, others=others, config=config.mesh)
-        offset = invert_se3(result.poses[anchor]) @ pose2
-        mesh, poses = mesh2, result.poses @ offset
+    elif motion == Motion.RIGID and refused is not None:
+        mesh, poses = refused
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
