@@ -14,7 +14,7 @@ from ovow.recon.backends import get_backend, list_backends, parse_backend_option
 from ovow.recon.geometry import render_rgbd
 from ovow.recon.motion import MotionConfig, classify_motion, measure_motion
 from ovow.recon.pipeline import ReconConfig, reconstruct
-from ovow.scene import Camera, Mesh, Motion, make_pose
+from ovow.scene import Camera, Ground, Mesh, Motion, invert_se3, make_pose
 from ovow.synth.toy import look_at
 
 SIZE = 112
@@ -285,3 +285,51 @@ def test_motion_classes():
     assert classify_motion(glitch, rmse) == Motion.STATIC
     ev = measure_motion(moving, rmse)
     assert ev.translation > 0.08 and ev.frames_used == T
+
+
+def test_a_mover_found_deformable_on_its_one_view_mesh_is_judged_on_the_mesh_of_all_views():
+    """A turning rigid object's one-view mesh holds filled-in space on its unseen side (a dumbbell's, between
+    its weights), which the camera sees through once it turns: that reads as a shape change. The mesh fused
+    over all frames with the tracked poses fits every frame, and the object is rigid."""
+    import manifold3d
+
+    from ovow.recon.mesh import reconstruct_mesh
+    from ovow.recon.pipeline import _build_instance
+    from ovow.recon.segment import Track
+    from ovow.recon.track import TrackResult
+
+    T = 10
+    box = trimesh.creation.box([0.1, 0.04, 0.06])
+    poses = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(15.0 * t), [0, 0, 1])[:3, :3],
+                                [0.0, 0.0, 0.03]) for t in range(T)])
+    slab = trimesh.creation.box([1.6, 1.6, 0.02])
+    camera = Camera.static(K, T, SIZE, SIZE, world_to_camera=look_at([0.0, -0.45, 0.35], [0.0, 0.0, 0.03]))
+    frames = render_rgbd([Mesh(box.vertices, box.faces), Mesh(slab.vertices, slab.faces)],
+                         np.stack([poses, np.repeat(make_pose(t=[0, 0, -0.01])[None], T, 0)]), camera,
+                         colors=np.array([[200, 40, 40], [150, 140, 120]], np.uint8))
+    masks = np.array([f.mask == 1 for f in frames])
+    seq = ArraySequence(np.array([f.color for f in frames]), np.array([f.depth for f in frames]), K=K,
+                        masks=masks.astype(np.uint8))
+
+    def mesh_fn(seq, camera, masks, anchor, *, poses_world=None, **kwargs):
+        mesh, pose = reconstruct_mesh(seq, camera, masks, anchor, poses_world=poses_world, **kwargs)
+        if poses_world is not None:
+            return mesh, pose
+        # the one-view mesh: a foot filled in behind it, 6 cm deep and 1.2 cm high, under the line of sight over
+        # its top back edge (hidden at the anchor, seen through once the object turns)
+        solid = manifold3d.Manifold(manifold3d.Mesh(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)))
+        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+        back = manifold3d.Manifold.cube([hi[0] - lo[0], 0.065, 0.012]).translate([lo[0], hi[1] - 0.005, lo[2]])
+        out = (solid + back).to_mesh()
+        return Mesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts)), pose
+
+    def track_fn(seq, camera, masks, mesh, anchor, pose_anchor, config=None):
+        offset = invert_se3(poses[anchor]) @ pose_anchor  # the mesh frame in the true object frame
+        return TrackResult(poses @ offset, np.ones(T), np.full(T, 0.001), [])
+
+    track = Track("red_box_0", masks)
+    fns = {"mesh": mesh_fn, "track": track_fn}
+    inst, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(), {})
+    assert inst.motion == Motion.RIGID, record
+    alone, _ = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(refuse_rigid=False), {})
+    assert alone.motion == Motion.DEFORMABLE  # what the one-view mesh says on its own
