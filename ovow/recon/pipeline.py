@@ -65,6 +65,10 @@ class ReconConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     backends: tuple[tuple[str, str], ...] = ()
     refuse_rigid: bool = True  #: fuse a rigid mover's mesh again over all frames with its tracked poses
+    #: deg: a mover found deformable that turned this much is fused again too and classified on that mesh: its
+    #: one-view mesh's unseen side came into view (suite 4d seed 9's dumbbell, 67 deg). A sponge pushed and
+    #: squashed (1.8 deg, deformable seed 5) is seen from one side throughout: its verdict stands
+    refuse_turned_deg: float = 20.0
     assemble: bool = True  #: hand the scene to physics assembly (stage 4)
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
     cache: bool = True  #: look up / store results in the stage-output cache
@@ -286,7 +290,8 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     vertices = None
     poses = result.poses
     refused = None
-    if motion != Motion.STATIC and evidence.moved and config.refuse_rigid and len(seq) > 1:
+    second_look = motion == Motion.DEFORMABLE and evidence.moved and evidence.rotation_deg >= config.refuse_turned_deg
+    if (motion == Motion.RIGID or second_look) and config.refuse_rigid and len(seq) > 1:
         # the first mesh saw the mover from the anchor only; its tracked poses let every frame add a side
         try:
             mesh2, pose2 = timed("mesh", fns["mesh"], seq, camera, masks, anchor, support=support,
@@ -295,7 +300,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
         except ReconstructionError:
             if motion == Motion.RIGID:
                 raise
-        if refused is not None and motion == Motion.DEFORMABLE:
+        if refused is not None and second_look:
             # a turning rigid object's one-view mesh holds filled-in space the camera later sees through (a
             # dumbbell's, between its weights: suite 4d seed 9); the mesh of all views fits every frame
             # unless the object changed shape, which carves it where the frames disagree
