@@ -229,8 +229,8 @@ def test_a_foot_hidden_behind_a_nearer_object_is_filled_down_to_the_support():
 
 def test_a_thin_walled_bowl_finds_its_half_turn_axis(monkeypatch):
     """A bowl's 5 mm wall turned about an axis a centimetre off lands outside the hidden space, so the
-    half-turn search must not step over the axis. Seen from 45 deg, with first candidates a fifth of the
-    object apart (no cap on the step), the axis found was off and the filled-in back doubled the bowl."""
+    half-turn search must not step over the axis. Seen from 45 deg, the wide grid alone (first candidates a
+    fifth of the object apart) found an axis off the bowl's and the filled-in back doubled it."""
     import ovow.recon.completion as completion
     from ovow.synth.assets import _bowl
 
@@ -239,7 +239,7 @@ def test_a_thin_walled_bowl_finds_its_half_turn_axis(monkeypatch):
     camera = _camera(target=(0.0, 0.0, 0.03), distance=0.5, elevation=45.0)
     seq, masks = _view([bowl], camera)
     mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
-    monkeypatch.setattr(completion, "_AXIS_COARSE_VOXELS", np.inf)
+    monkeypatch.setattr(completion, "_AXIS_FINE_GAIN", np.inf)
     wide, wide_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
     iou, iou_wide = _iou(mesh, pose, bowl), _iou(wide, wide_pose, bowl)
     assert iou > 0.6 and iou > iou_wide + 0.3, (iou, iou_wide)  # measured 0.65 / 0.20

@@ -55,11 +55,15 @@ _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
 _FAR_WALL_COS = -0.5
 #: height slabs of the revolution-axis fit (each its own radius)
 _REVOLUTION_SLABS = 8
-#: voxels between the half-turn search's first candidates at most: a thin wall turned about an axis a
-#: centimetre off lands outside ``H``, so a coarser grid can miss the axis altogether (suite 4d seed 4's
-#: bowl, GT masks: a fifth of the object's extent apart, the best axis was 4 cm off, 60 % of the turned
-#: surface outside ``H`` against 1 % at the true axis; Obj-IoU 0.47 -> 0.74 at 3 voxels)
-_AXIS_COARSE_VOXELS = 3
+#: voxels between the first candidates of the half-turn search's fine grid: a thin wall turned about an axis a
+#: centimetre off lands outside ``H``, so the wide grid (a fifth of the object apart) can miss the axis
+#: altogether (suite 4d seed 4's bowl, GT masks: the best axis was 4 cm off, 60 % of the turned surface outside
+#: ``H`` against 1 % at the true axis; Obj-IoU 0.47 -> 0.74) ...
+_AXIS_FINE_VOXELS = 3
+#: ... and the fine grid's axis is taken only where its violations are this much fewer: elsewhere its finer
+#: candidates find the least kept volume at a rugged sub-voxel optimum as often as not (seed 9's refused tube:
+#: 6.4 % against 6.6 %, and a thinner wall, IoU 0.22 against 0.47; seed 11's bracket 0.54 against 0.58)
+_AXIS_FINE_GAIN = 0.05
 #: candidate axes scored at once (memory: batch x probe points x 3 floats)
 _AXIS_BATCH = 64
 
@@ -143,21 +147,31 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
                 out[row, k:k + len(batch)] = (inside & table[flat]).reshape(len(batch), -1).mean(axis=1)
         return 1.0 - out[0], out[1]
 
-    # search the axis in the plane orthogonal to up: coarse over the object, then finer around the best
+    def search(start: np.ndarray, coarse: float, count: int) -> tuple[np.ndarray, float]:
+        """Coarse candidates ``count`` steps either side of ``start``, then finer around the best: (axis, violation)."""
+        best, floor = start, None
+        for step, n in ((coarse, count), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
+            offsets = step * np.arange(-n, n + 1)
+            da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
+            axes = best + da[:, None] * a + db[:, None] * b
+            violation, kept = scores(axes)
+            floor = violation.min() if floor is None else min(floor, violation.min())
+            admissible = violation <= floor + slack
+            best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
+        return best, float(floor)
+
+    # search the axis in the plane orthogonal to up: coarse over the object (a fifth of it apart), then finer
+    # around the best. A thin wall turned about an axis a centimetre off lands outside H, so that grid can
+    # step over the axis: a grid of a few voxels' steps replaces it where it finds clearly fewer violations
     a, b = horizontal_basis(up)
     span = 0.5 * float(np.ptp(probe_h @ np.stack([a, b], axis=1), axis=0).max())
-    best = probe_s.mean(axis=0)
-    floor = None
-    coarse = min(max(span / 5, grid.voxel), _AXIS_COARSE_VOXELS * grid.voxel)
-    for step, count in ((coarse, int(np.ceil(span / coarse))), (grid.voxel * 2, 3), (grid.voxel / 2, 3)):
-        offsets = step * np.arange(-count, count + 1)
-        da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
-        axes = best + da[:, None] * a + db[:, None] * b
-        violation, kept = scores(axes)
-        floor = violation.min() if floor is None else min(floor, violation.min())
-        admissible = violation <= floor + slack
-        best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
-    return best
+    start = probe_s.mean(axis=0)
+    wide, v_wide = search(start, max(span / 5, grid.voxel), 5)
+    step = _AXIS_FINE_VOXELS * grid.voxel
+    if step * 5 >= span:
+        return wide
+    fine, v_fine = search(start, step, int(np.ceil(span / step)))
+    return fine if v_fine < v_wide - _AXIS_FINE_GAIN else wide
 
 
 def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye: np.ndarray,
