@@ -168,8 +168,8 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
     start = probe_s.mean(axis=0)
     wide, v_wide = search(start, max(span / 5, grid.voxel), 5)
     step = _AXIS_FINE_VOXELS * grid.voxel
-    if step * 5 >= span:
-        return wide
+    if step * 5 >= span or v_wide <= _AXIS_FINE_GAIN:
+        return wide  # the same grid, or nothing the fine one could replace it for
     fine, v_fine = search(start, step, int(np.ceil(span / step)))
     return fine if v_fine < v_wide - _AXIS_FINE_GAIN else wide
 
