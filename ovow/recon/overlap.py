@@ -172,7 +172,7 @@ def _stacked(wi: np.ndarray, wj: np.ndarray, shared_points: np.ndarray, up: np.n
     return _footprint(shared_points, up) >= config.stacked_cover * _footprint(w_upper, up)
 
 
-def _under_seen(shared, seen: tuple[np.ndarray | None, np.ndarray | None], up: np.ndarray, config: OverlapConfig
+def _shared_under_seen(shared, seen: tuple[np.ndarray | None, np.ndarray | None], up: np.ndarray, config: OverlapConfig
                 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Samples (S, 3) inside the shared volume (a manifold) and (2, S) bool: which lie straight below each
     object's seen surface (world points at the first frame); None when either was not given."""
@@ -200,6 +200,12 @@ def _owner(shares: tuple[float, float], config: OverlapConfig) -> int | None:
     return None
 
 
+def _upright_prism(manifold3d, points: np.ndarray, a: Instance, b: Instance, up: np.ndarray):
+    """The convex hull of ``points`` (N, 3, world) swept along gravity past both objects, up and down."""
+    reach = float(np.ptp(np.concatenate([_world(a), _world(b)]) @ up)) + 1.0
+    return manifold3d.Manifold.hull_points(np.concatenate([points + reach * up, points - reach * up]).tolist())
+
+
 def _split(manifold3d, a: Instance, b: Instance, ma, mb, points: np.ndarray, direction: np.ndarray, up: np.ndarray):
     """Both objects cut by the upright plane across ``direction`` through the centre of the shared volume.
 
@@ -211,9 +217,7 @@ def _split(manifold3d, a: Instance, b: Instance, ma, mb, points: np.ndarray, dir
     if direction @ (_world(b).mean(axis=0) - _world(a).mean(axis=0)) < 0:
         direction = -direction  # from a towards b
     offset = float(direction @ centre)
-    reach = float(np.ptp(np.concatenate([_world(a), _world(b)]) @ up)) + 1.0  # past both objects along gravity
-    prism = manifold3d.Manifold.hull_points(np.concatenate([points + reach * up, points - reach * up]).tolist())
-    b_side, a_side = prism.split_by_plane(direction.tolist(), offset)
+    b_side, a_side = _upright_prism(manifold3d, points, a, b, up).split_by_plane(direction.tolist(), offset)
     return _instance_from(a, ma - b_side), _instance_from(b, mb - a_side)
 
 
@@ -253,7 +257,7 @@ def resolve_overlaps(
                 out[upper] = cut
                 notes.append(f"{out[upper].label} cut by {out[lower].label} ({volume * 1e6:.0f} cm^3 shared, stacked)")
                 continue
-            over = _under_seen(shared, (seen.get(label_i), seen.get(label_j)), up, config)
+            over = _shared_under_seen(shared, (seen.get(label_i), seen.get(label_j)), up, config)
             shares = None if over is None else tuple(float(x.mean()) for x in over[1])
             owner = None if shares is None else _owner(shares, config)
             if owner is not None:
@@ -263,9 +267,7 @@ def resolve_overlaps(
                 # (the bowl's filled-in back over the cone's foot: the cone would be stacked on it)
                 free = over[0][~over[1][1 - owner]]
                 if len(free) >= 4:
-                    reach = float(np.ptp(np.concatenate([wi, wj]) @ up)) + 1.0
-                    m_lose = m_lose - manifold3d.Manifold.hull_points(
-                        np.concatenate([free + reach * up, free - reach * up]).tolist())
+                    m_lose = m_lose - _upright_prism(manifold3d, free, out[i], out[j], up)
                 cut = _instance_from(out[lose], m_lose - m_keep)
                 if cut is not None:
                     out[lose] = cut

@@ -46,7 +46,7 @@ from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
 from ovow.recon.threads import open3d_single_threaded
 from ovow.recon.track import TrackConfig, lock_static
-from ovow.scene import Camera, Ground, Instance, Lighting, Motion, Scene, invert_se3, thaw
+from ovow.scene import Camera, Ground, Instance, Lighting, Mesh, Motion, Scene, invert_se3, thaw
 
 log = logging.getLogger("ovow.recon")
 
@@ -282,10 +282,15 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
                               config=config.mesh)
     result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, pose_anchor, config=config.track)
     extent = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
-    shape = timed("motion", rigid_fit_residual, seq, camera, masks, mesh.vertices, mesh.faces, result.poses,
-                  config.motion)
-    evidence = timed("motion", measure_motion, result.poses, result.rmse, anchor=anchor, fitness=result.fitness,
-                     extent=extent, vertices=mesh.vertices, shape_residual=shape, config=config.motion)
+
+    def judged(model: Mesh, model_poses: np.ndarray):
+        """The motion evidence of ``model`` posed at ``model_poses``, its rigid-fit residual included."""
+        shape = timed("motion", rigid_fit_residual, seq, camera, masks, model.vertices, model.faces, model_poses,
+                      config.motion)
+        return timed("motion", measure_motion, model_poses, result.rmse, anchor=anchor, fitness=result.fitness,
+                     extent=extent, vertices=model.vertices, shape_residual=shape, config=config.motion)
+
+    evidence = judged(mesh, result.poses)
     motion = evidence.motion
     vertices = None
     poses = result.poses
@@ -304,11 +309,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
             # a turning rigid object's one-view mesh holds filled-in space the camera later sees through (a
             # dumbbell's, between its weights: suite 4d seed 9); the mesh of all views fits every frame
             # unless the object changed shape, which carves it where the frames disagree
-            mesh2, poses2 = refused
-            shape2 = timed("motion", rigid_fit_residual, seq, camera, masks, mesh2.vertices, mesh2.faces, poses2,
-                           config.motion)
-            evidence2 = timed("motion", measure_motion, poses2, result.rmse, anchor=anchor, fitness=result.fitness,
-                              extent=extent, vertices=mesh2.vertices, shape_residual=shape2, config=config.motion)
+            evidence2 = judged(*refused)
             if evidence2.motion == Motion.RIGID:
                 motion, evidence = Motion.RIGID, evidence2
     if motion == Motion.STATIC:
