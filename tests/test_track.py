@@ -205,6 +205,30 @@ def test_global_registration_is_repeatable():
     assert np.linalg.norm(T_cam[:3, 3] - truth[:3, 3]) < 0.005
 
 
+def test_outline_distances_are_exact_and_repeat_bit_for_bit():
+    """OpenCV's precise distance transform gave the same mask distances differing in the last bit from call
+    to call, and a track grew that into a centimetre; the outline term's distances must repeat exactly."""
+    from scipy.spatial import cKDTree
+
+    from ovow.recon.track import _Registrar
+
+    seq, camera, masks, mesh, _ = _scene(4)
+    reg = _Registrar(mesh, TrackConfig())
+    maps = [reg._outline_maps(reg.observe(seq, camera, masks, 2)) for _ in range(200)]
+    for other in maps[1:]:
+        assert all(np.array_equal(a, b) for a, b in zip(maps[0], other))
+    lo, sdf = maps[0][:2]
+    # the signed distance to the nearest pixel across the outline (> 0 outside the mask), brute force
+    m = masks[2][lo[0]:lo[0] + sdf.shape[0], lo[1]:lo[1] + sdf.shape[1]]
+    grid = np.indices(m.shape).reshape(2, -1).T
+    inside, outside = grid[m.ravel()], grid[~m.ravel()]
+    want = np.where(m.ravel(), -cKDTree(outside).query(grid)[0], cKDTree(inside).query(grid)[0])
+    assert np.abs(sdf.ravel() - want).max() < 1e-5
+    # a frame's refinements (the candidate poses of a re-registration) share its maps
+    obs = reg.observe(seq, camera, masks, 1)
+    assert reg._outline_maps(obs) is reg._outline_maps(obs)
+
+
 def _striped(points: np.ndarray) -> np.ndarray:
     """(N, 3) uint8: eight red / white stripes around the z axis (a mug's pattern, no handle)."""
     stripe = (np.floor(np.arctan2(points[:, 1], points[:, 0]) / (np.pi / 4)) % 2).astype(bool)

@@ -286,6 +286,7 @@ class _Observation:
     depth: np.ndarray  # (H, W) the frame's depth, metres
     mask: np.ndarray  # (H, W) bool, the object's (uneroded) mask
     colour: np.ndarray  # (H, W, 3) float RGB in [0, 1]
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # what refinements of this frame share
 
 
 class _Registrar:
@@ -503,17 +504,7 @@ class _Registrar:
         cfg, cv2, K = self.config, self.cv2, obs.K
         H, W = obs.mask.shape
         (r0, c0), (r1, c1) = obs.box
-        # the observed mask's signed distance (px, > 0 outside) and the nearest depth of anything else within 2 px
-        pad = int(np.ceil(cfg.silhouette_max_px)) + 2
-        lo = np.maximum(np.array([r0, c0]) - pad, 0)
-        hi = np.minimum(np.array([r1, c1]) + pad, [H - 1, W - 1])
-        m = obs.mask[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1].astype(np.uint8)
-        sdf = (cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-               - cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
-        grad_r, grad_c = np.gradient(sdf)
-        d = obs.depth[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
-        other = np.where((m == 0) & (d > 0), d, 1e6).astype(np.float32)
-        nearer = cv2.erode(other, np.ones((5, 5), np.uint8))
+        lo, sdf, grad_r, grad_c, nearer = self._outline_maps(obs)
         area = (r1 - r0 + 1) * (c1 - c0 + 1)
         step = max(1, int(np.ceil(np.sqrt(area / cfg.silhouette_rays))))
         grid_r, grid_c = np.mgrid[r0:r1 + 1:step, c0:c1 + 1:step]
@@ -571,6 +562,27 @@ class _Registrar:
             if steps == 1:  # converged at once: a new rendering would find the same pairs
                 break
         return T_cam
+
+    def _outline_maps(self, obs: _Observation) -> tuple[np.ndarray, ...]:
+        """The observed mask's signed distance (px, > 0 outside) and its gradient, and the nearest depth of
+        anything else within 2 px, over the observation's box grown by ``silhouette_max_px``; the box's corner
+        first. Kept with the observation: a frame's outline refinements (candidate poses) share them."""
+        from scipy import ndimage
+
+        if "outline" not in obs.cache:
+            H, W = obs.mask.shape
+            pad = int(np.ceil(self.config.silhouette_max_px)) + 2
+            lo = np.maximum(np.asarray(obs.box[0]) - pad, 0)
+            hi = np.minimum(np.asarray(obs.box[1]) + pad, [H - 1, W - 1])
+            m = obs.mask[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+            # SciPy's exact transform, not OpenCV's DIST_MASK_PRECISE: that one gives the same mask distances
+            # differing in the last bit from call to call (OpenCV 5.1, on one thread too), and tracking grew that
+            # into a centimetre over a video (suite 4d seed 9's can, seed 11 in BENCHMARKS.md)
+            sdf = (ndimage.distance_transform_edt(~m) - ndimage.distance_transform_edt(m)).astype(np.float32)
+            d = obs.depth[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+            other = np.where(~m & (d > 0), d, 1e6).astype(np.float32)
+            obs.cache["outline"] = (lo, sdf, *np.gradient(sdf), self.cv2.erode(other, np.ones((5, 5), np.uint8)))
+        return obs.cache["outline"]
 
     def _outline_terms(self, X: np.ndarray, K: np.ndarray, centre: np.ndarray, lo: np.ndarray, sdf: np.ndarray,
                        grad_r: np.ndarray, grad_c: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
