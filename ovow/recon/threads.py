@@ -13,8 +13,9 @@ then the limit from before the first is restored. (torch's thread count is per t
 Not covered: Open3D 0.20's tensor RGB-D odometry with ``Method.Hybrid`` (the camera stage under a
 moving camera) gives other poses in other processes even on one thread, and its first call in a
 process differs from the later ones (``PointToPlane`` and ``Intensity`` repeat exactly), so a
-reconstruction under a moving camera can differ from run to run; and a track can pick up a 1e-8
-difference from a source not yet found and grow it (suite 4d seed 11, still camera; BENCHMARKS.md).
+reconstruction under a moving camera can differ from run to run. (The 1e-8 a still-camera track used to
+pick up and grow came from OpenCV's ``DIST_MASK_PRECISE`` distance transform, which is not repeatable:
+:mod:`ovow.recon.track` uses SciPy's.)
 """
 
 from __future__ import annotations

@@ -31,9 +31,10 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   closest to the prediction is kept (a symmetric object fits several poses), and the frame is
   listed in ``TrackResult.reregistered``. Sampling and RANSAC are seeded and single-threaded,
   and the pipeline runs Open3D one thread per call (:mod:`ovow.recon.threads`), which took away
-  the spread of ICP's reductions. A track can still differ run to run where neither geometry nor
-  texture decides a motion: two runs of suite 4d seed 11 (still camera) start the backward pass
-  2.5e-8 apart and end 1.2 cm apart (source not found; see BENCHMARKS.md).
+  the spread of ICP's reductions; the outline term's signed distance is SciPy's exact transform,
+  because OpenCV's ``DIST_MASK_PRECISE`` gives the same mask distances differing in the last bit
+  from call to call, which a track grew into a centimetre where neither geometry nor texture
+  decides a motion (suite 4d seeds 9 and 11, still cameras). A track repeats bit for bit.
 - Frames where the object is not seen keep the last pose (and restart the velocity).
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
