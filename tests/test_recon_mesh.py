@@ -313,6 +313,28 @@ def test_hidden_middle_of_a_block_under_a_board_holds_the_board_up(board_on_bloc
     assert ious["held"] > 0.55 and ious["held"] > ious["off"] + 0.3, ious
 
 
+def test_a_can_under_a_standing_tube_stays_solid_under_the_tubes_hollow():
+    """A tube (open at both ends) standing on a can hides the can's top inside its walls, and no view sees
+    it; held down under the tube's walls only, the revolution completion took the unseen middle for the
+    inside of a cup and hollowed the can (suite 4d seed 10: 205 cm^3 of 470)."""
+    import trimesh
+
+    from ovow.synth.assets import _difference
+
+    can = trimesh.creation.cylinder(radius=0.04, height=0.09, sections=64)
+    outer = trimesh.creation.cylinder(radius=0.034, height=0.1, sections=64)
+    inner = trimesh.creation.cylinder(radius=0.029, height=0.15, sections=64)
+    tube = _difference(outer, inner)
+    meshes = [Mesh(can.vertices, can.faces), Mesh(tube.vertices, tube.faces)]
+    poses = np.stack([make_pose(t=[0, 0, 0.045])[None], make_pose(t=[0, 0, 0.14])[None]])
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    camera = Camera(K[None], look_at([0.0, -0.42, 0.5], [0, 0, 0.07])[None], 256, 256)
+    seq = _render(meshes, poses, camera)
+    mesh, pose = reconstruct_mesh(seq, camera, _masks(seq, 0), 0, support=Ground())
+    assert mesh.volume > 0.8 * meshes[0].volume, (mesh.volume, meshes[0].volume)
+    assert _compare(mesh, pose, meshes[0], poses[0, 0])[0] > 0.75
+
+
 def test_soft_template_is_only_as_thick_as_its_seen_side(board_on_block):
     """A soft object's template (MeshConfig.soft_template) is not filled down towards the table under it."""
     meshes, poses, camera, seq = board_on_block

@@ -70,7 +70,7 @@ _AXIS_BATCH = 64
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
              surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config,
-             eye: np.ndarray | None = None) -> np.ndarray:
+             eye: np.ndarray | None = None, unknown: np.ndarray | None = None) -> np.ndarray:
     """Completed occupancy (N,) bool over the grid (see module docstring).
 
     Parameters
@@ -86,6 +86,8 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     config : :class:`~ovow.recon.mesh.MeshConfig`
     eye : (3,) the anchor camera's centre, fusion frame (the revolution axis is fitted to the surface
         facing it); None: the half-turn axis is kept
+    unknown : (N,) bool, voxels outside ``H`` that no view saw free (hidden behind another object):
+        they do not make a ring free
     """
     from scipy import ndimage
 
@@ -107,8 +109,9 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
                 keep = _half_turn_kept(grid, occ, axis, up)
-            revolved, hollow = _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d, config,
-                                         surface_pts, eye)
+            seen_or_hidden = tolerant if unknown is None else tolerant | unknown
+            revolved, hollow = _revolved(grid, occ, seen_or_hidden, tsdf, observed, foreign, axis, up, support_d,
+                                         config, surface_pts, eye)
             keep &= revolved
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
@@ -250,7 +253,9 @@ def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d:
         return np.bincount(cell, weights=weights, minlength=nr * nh).reshape(nr, nh)
 
     count = per_cell(None)
-    # a ring is free when enough of it was seen free (outside the tolerant H): not one stray voxel
+    # a ring is free when enough of it was seen free (outside the tolerant H, and not hidden by another object:
+    # inside a tube standing on a can, the can's unseen top would start a cavity down through the can):
+    # not one stray voxel
     free = count - per_cell(tolerant) > np.maximum(config.revolution_free_fraction * count, 0.5)
     wall = per_cell(observed & (tsdf <= 0.0)) > 0  # seen surface, or just behind it
     blocked = wall | (per_cell(foreign) > 0)

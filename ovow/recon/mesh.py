@@ -182,13 +182,14 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     eye = invert_se3(ref_to_cam[anchor])[:3, 3]  # the anchor camera's centre, fusion frame
     # a soft template keeps the grid padded on every side, as the deformable suite was measured with it
     grid = _Grid.around(anchor_pts, up, plane_d, config, eye=None if config.soft_template else eye)
-    occ, field, observed, foreign, held_up = _fuse_and_carve(grid, seq, camera, masks, core, anchor, views, ref_to_cam,
-                                                             up, plane_d, anchor_pts, config)
+    occ, field, observed, foreign, held_up, unknown = _fuse_and_carve(grid, seq, camera, masks, core, anchor, views,
+                                                                      ref_to_cam, up, plane_d, anchor_pts, config)
     if config.soft_template:
         idx = np.flatnonzero(occ)
         occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel, eye)]] = False
     if config.symmetric_completion:
-        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye) | held_up
+        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye,
+                       unknown=unknown) | held_up
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
     colors = _vertex_colors(mesh_v, seq, camera, core, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
@@ -415,8 +416,9 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
 
     Returns flat arrays over the grid: ``occ (N,) bool``, ``tsdf (N,) float32`` (in units of the
     truncation, negative behind the surface), ``observed (N,) bool`` (TSDF has weight),
-    ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view) and
-    ``held_up (N,) bool`` (in ``occ`` under an object resting on ours: kept by the completion).
+    ``foreign (N,) bool`` (in ``occ`` only because another object hides it in the anchor view),
+    ``held_up (N,) bool`` (in ``occ`` under an object resting on ours: kept by the completion) and
+    ``unknown (N,) bool`` (not in ``occ``, but not seen free: below our top, hidden behind another object).
     """
     cv2 = require("cv2", "mask dilation in the mesh stage", "opencv-python-headless")
     top = float(np.max(anchor_pts @ up))  # highest seen point, along up
@@ -469,6 +471,10 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     by_other = admitted & ~core[anchor][r, c]
     over = by_other & (seen_pts @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
     admitted &= ~over
+    # not ours to fill, but not seen free either: below our top, behind something nearer that is not us
+    # (inside a tube standing on a can, the can's top, which no view sees)
+    unknown = np.zeros(n, bool)
+    unknown[cand[inside][behind & ~admitted & ~core[anchor][r, c] & (seen_pts @ up.astype(np.float32) <= top)]] = True
     inside[inside] = admitted
     by_other, held = by_other[admitted], held[admitted]
     cand, pts = cand[inside], pts[inside]
@@ -512,7 +518,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     foreign[cand[by_other & ~carved]] = True
     held_up = np.zeros(n, bool)
     held_up[cand[held & ~carved]] = True
-    return occ, tsdf, observed, foreign, held_up
+    return occ, tsdf, observed, foreign, held_up, unknown
 
 
 def _foot_hidden_in_front(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray,
