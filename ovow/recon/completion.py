@@ -109,8 +109,8 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
                 keep = _half_turn_kept(grid, occ, axis, up)
-            seen_or_hidden = tolerant if unknown is None else tolerant | unknown
-            revolved, hollow = _revolved(grid, occ, seen_or_hidden, tsdf, observed, foreign, axis, up, support_d,
+            not_free = tolerant if unknown is None else tolerant | unknown
+            revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
                                          config, surface_pts, eye)
             keep &= revolved
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
@@ -235,10 +235,11 @@ def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> 
     return kept
 
 
-def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d: float, config,
+def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d: float, config,
               surface_pts: np.ndarray, eye: np.ndarray | None):
     """(N,) bool voxels whose ring about the axis is in ``H``, less the continued cavities; and (N,) bool
-    the voxels of a vessel's interior (see :func:`_vessel_interior`)."""
+    the voxels of a vessel's interior (see :func:`_vessel_interior`). ``not_free`` (N,) bool: the voxels
+    not seen free (the tolerant ``H``, and those another object hides)."""
     # height along the axis and distance from it, per voxel, from the grid's three 1-D coordinates
     x, y, z = (grid.origin[k] - axis[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
     x, y, z = x[:, None, None], y[None, :, None], z[None, None, :]
@@ -253,10 +254,9 @@ def _revolved(grid, occ, tolerant, tsdf, observed, foreign, axis, up, support_d:
         return np.bincount(cell, weights=weights, minlength=nr * nh).reshape(nr, nh)
 
     count = per_cell(None)
-    # a ring is free when enough of it was seen free (outside the tolerant H, and not hidden by another object:
-    # inside a tube standing on a can, the can's unseen top would start a cavity down through the can):
-    # not one stray voxel
-    free = count - per_cell(tolerant) > np.maximum(config.revolution_free_fraction * count, 0.5)
+    # a ring is free when enough of it was seen free (not even hidden by another object: inside a tube standing
+    # on a can, the can's unseen top would start a cavity down through the can): not one stray voxel
+    free = count - per_cell(not_free) > np.maximum(config.revolution_free_fraction * count, 0.5)
     wall = per_cell(observed & (tsdf <= 0.0)) > 0  # seen surface, or just behind it
     blocked = wall | (per_cell(foreign) > 0)
     height = h.min() + np.arange(nh) * grid.voxel + (axis @ up + support_d)  # above the support

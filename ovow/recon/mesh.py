@@ -443,6 +443,8 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     d0 = seq[anchor].depth[r, c]
     margin = config.carve_margin_voxels * grid.voxel
     behind = (d0 > 0) & (d0 < z[inside] - margin)  # something nearer is seen at this pixel
+    height = seen_pts @ up.astype(np.float32)  # along up, as ``top``
+    ours = core[anchor][r, c]
     admitted = frustum[r, c] | ((outline[r, c] > 0) & behind & (not config.soft_template))
     if plane_d is not None and config.hidden_foot and not config.soft_template and _foot_hidden_in_front(
             seq[anchor].depth, mask0 > 0, camera.K[anchor], ref_to_cam[anchor], anchor_pts, up, plane_d, margin,
@@ -457,7 +459,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
                                  up, lateral, config.resting_tol_voxels * grid.voxel,
                                  (config.resting_edge_jump, config.resting_edge_jump_rel))
         if len(on_top):
-            below_top = seen_pts @ up.astype(np.float32) <= top
+            below_top = height <= top
             # ... straight back along the line of sight from our seen width, not the whole footprint of a
             # slab lying across us
             u_seen, u = anchor_pts @ lateral, seen_pts @ lateral.astype(np.float32)
@@ -468,13 +470,13 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     # outside our own mask (hidden by another object, or in the dilation ring next to one) and along a
     # contact with another mask only up to our highest seen point: what hides the space above is resting
     # on us (a mug on a book)
-    by_other = admitted & ~core[anchor][r, c]
-    over = by_other & (seen_pts @ up.astype(np.float32) > top + config.occluded_headroom_voxels * grid.voxel)
+    by_other = admitted & ~ours
+    over = by_other & (height > top + config.occluded_headroom_voxels * grid.voxel)
     admitted &= ~over
     # not ours to fill, but not seen free either: below our top, behind something nearer that is not us
     # (inside a tube standing on a can, the can's top, which no view sees)
     unknown = np.zeros(n, bool)
-    unknown[cand[inside][behind & ~admitted & ~core[anchor][r, c] & (seen_pts @ up.astype(np.float32) <= top)]] = True
+    unknown[cand[inside][behind & ~admitted & ~ours & (height <= top)]] = True
     inside[inside] = admitted
     by_other, held = by_other[admitted], held[admitted]
     cand, pts = cand[inside], pts[inside]
