@@ -216,6 +216,13 @@ class _Joined:
     def join(self, part, host) -> None:
         self.parent[self.root(part)] = self.root(host)
 
+    def relabel(self, labels: np.ndarray) -> np.ndarray:
+        """``labels`` (an id image over these ids, 0 = none) with each id replaced by its group's root."""
+        lut = np.zeros(labels.max() + 1, np.int32)
+        for i in self.parent:
+            lut[i] = self.root(i)
+        return lut[labels]
+
 
 def _stacked(masks: list[np.ndarray], means: list[np.ndarray], regions: np.ndarray, i: int, j: int,
              height: np.ndarray, cfg: SegmentConfig, ndimage) -> tuple[int, int, float] | None:
@@ -396,6 +403,7 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
         return out
     labels = _merge_and_ground(out, height, depth, rare, on_support, lab, cfg, ndimage)
     labels = _join_occluded(labels, cam_pts, height, lab, cfg, ndimage)
+    labels = _join_necks(labels, cam_pts, lab, cfg, ndimage)
     return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
 
 
@@ -444,10 +452,46 @@ def _join_occluded(labels: np.ndarray, cam_pts: np.ndarray, height: np.ndarray, 
                 np.abs(z - 0.5 * (depth[pa] + depth[pb])) < cfg.amodal_depth)
             if front.any() and (front | seen).mean() >= cfg.amodal_cover:
                 joined.join(b, a)
-    lut = np.zeros(labels.max() + 1, np.int32)
-    for i in ids:
-        lut[i] = joined.root(i)
-    return lut[labels]
+    return joined.relabel(labels)
+
+
+def _join_necks(labels: np.ndarray, cam_pts: np.ndarray, lab: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
+    """Join two pieces of one colour that meet in the image only along a neck (``neck_width``).
+
+    A dumbbell seen along its bar shows the bar running into the weight in front of it: a
+    depth jump of the weight's radius parts them, and nothing in this one view says the bar
+    goes on behind. Two separate objects that one hides partly meet along the hiding one's
+    outline, as long as the hidden one is wide; one touching a neighbour only through a
+    part narrower than a finger, and wider elsewhere (each piece at least three contacts
+    across, in pixels), is a bar, a handle or a stem of the same object.
+    """
+    ids = [int(i) for i in np.unique(labels) if i]
+    if cfg.neck_width <= 0 or len(ids) < 2:
+        return labels
+    # metres per pixel per metre of depth (1 / fx of the working grid), from the grid's own rays
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ray = np.diff(cam_pts[..., 0] / cam_pts[..., 2], axis=1)
+    ray = ray[np.isfinite(ray)]
+    if not len(ray):
+        return labels
+    pixel = float(np.median(ray))
+    boxes = ndimage.find_objects(labels)
+    colour = {i: colour_of(lab[labels == i]) for i in ids}
+    area = {i: int((labels == i).sum()) for i in ids}
+    joined = _Joined(ids)
+    for a in ids:
+        sl = _grow_box(boxes[a - 1], 2, labels.shape)
+        own = labels[sl] == a
+        for b in {int(x) for x in np.unique(labels[sl][ndimage.binary_dilation(own) & ~own]) if x > a}:
+            if np.linalg.norm(colour[a] - colour[b]) >= cfg.colour_edge_delta:
+                continue
+            other = labels[sl] == b
+            side_a, side_b = own & ndimage.binary_dilation(other), other & ndimage.binary_dilation(own)
+            contact = int(min(side_a.sum(), side_b.sum()))
+            z = float(np.median(cam_pts[sl][..., 2][side_a | side_b]))
+            if contact * z * pixel <= cfg.neck_width and min(area[a], area[b]) >= (3 * contact) ** 2:
+                joined.join(b, a)
+    return joined.relabel(labels)
 
 
 def _rare_colour(lab: np.ndarray, common: np.ndarray, cfg: SegmentConfig) -> np.ndarray:

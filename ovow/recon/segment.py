@@ -84,6 +84,10 @@ class SegmentConfig:
     #: of the gap between them, are one object behind it (0 = never joined)
     amodal_depth: float = 0.05  #: m: ... if the ends are at a consistent depth (this close in depth)
     amodal_cover: float = 0.9  #: ... and this share of the image line between the ends is nearer objects
+    #: m: two pieces of one colour (within colour_edge_delta) that touch in the image along no more than this
+    #: (both much wider than their contact) are one object seen past itself: a dumbbell's bar running into the
+    #: weight in front of it, its end ~5 cm behind the weight's rim (suite 4d seed 10). 0 = never joined
+    neck_width: float = 0.015
     touch_height: float = 0.03  #: m: a component reaching this close to the support rests on it
     touch_fraction: float = 0.6  #: ... or whose lowest point is below this fraction of its top height
     min_support_contact: int = 4  #: px (working resolution) of visible support a resting object must border
