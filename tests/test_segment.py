@@ -475,26 +475,17 @@ def test_a_can_before_a_bottle_of_a_like_colour_is_its_own_instance():
     assert max(_iou(tr.masks, can) for tr in dec.tracks) > 0.9  # 0.17, inside the bottle's mask, before
 
 
-def _dumbbell(radius=0.04, width=0.025, bar=0.006, gap=0.1) -> Mesh:
-    """Two weights (discs along y) and the bar between them, centred at the origin."""
-    turn = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
-    parts = []
-    for y, r, h in ((-(gap + width) / 2, radius, width), ((gap + width) / 2, radius, width), (0.0, bar, gap + width)):
-        part = trimesh.creation.cylinder(radius=r, height=h, sections=48)
-        part.apply_transform(turn)
-        part.apply_translation([0.0, y, 0.0])
-        parts.append(part)
-    m = trimesh.util.concatenate(parts)
-    return Mesh(m.vertices, m.faces)
-
-
-@pytest.mark.parametrize("yaw", [0.0, 30.0])
+@pytest.mark.parametrize("yaw", [90.0, 120.0])
 def test_a_dumbbell_seen_along_its_bar_is_one_instance(yaw):
-    # the bar runs into the near weight ~5 cm behind its rim: a depth jump parts them, one colour and a
-    # contact of a bar's width join them (neck_width); without that rule they are two
-    pose = make_pose(t=[0.0, 0.0, 0.04])
+    # the library's dumbbell (suite 4d's) turned to point its bar at the camera: the bar runs into the near
+    # weight behind its rim, a depth jump parts them, one colour and a contact of a bar's width join them
+    # (neck_width); without that rule they are two
+    from ovow.synth.assets import library_asset
+
+    shape = library_asset("dumbbell", np.random.default_rng(0)).mesh
+    pose = make_pose(t=[0.0, 0.0, shape.extents[2] / 2])
     pose[:3, :3] = trimesh.transformations.rotation_matrix(np.radians(yaw), [0, 0, 1])[:3, :3]
-    seq, camera = _film([(_dumbbell(), _still(pose))], [[40, 80, 200]], size=256)
+    seq, camera = _film([(Mesh(shape.vertices, shape.faces), _still(pose))], [[40, 80, 200]], size=256)
     dec = decompose(_without_masks(seq), camera)
     assert len(dec.tracks) == 1 and _iou(dec.tracks[0].masks[0], seq[0].mask == 1) > 0.9
     assert len(decompose(_without_masks(seq), camera, SegmentConfig(neck_width=0.0)).tracks) == 2

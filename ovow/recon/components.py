@@ -482,11 +482,12 @@ def _join_necks(labels: np.ndarray, cam_pts: np.ndarray, lab: np.ndarray, cfg: S
     for a in ids:
         sl = _grow_box(boxes[a - 1], 2, labels.shape)
         own = labels[sl] == a
-        for b in {int(x) for x in np.unique(labels[sl][ndimage.binary_dilation(own) & ~own]) if x > a}:
+        grown = ndimage.binary_dilation(own)
+        for b in {int(x) for x in np.unique(labels[sl][grown & ~own]) if x > a}:
             if np.linalg.norm(colour[a] - colour[b]) >= cfg.colour_edge_delta:
                 continue
             other = labels[sl] == b
-            side_a, side_b = own & ndimage.binary_dilation(other), other & ndimage.binary_dilation(own)
+            side_a, side_b = own & ndimage.binary_dilation(other), other & grown
             contact = int(min(side_a.sum(), side_b.sum()))
             z = float(np.median(cam_pts[sl][..., 2][side_a | side_b]))
             if contact * z * pixel <= cfg.neck_width and min(area[a], area[b]) >= (3 * contact) ** 2:
