@@ -50,6 +50,7 @@ import numpy as np
 from ovow.errors import InputError, require
 from ovow.progress import progress
 from ovow.recon.geometry import backproject, kabsch, sample_surface, transform
+from ovow.recon.threads import open3d_single_threaded
 from ovow.scene import Camera, Mesh, invert_se3, rotation_angle_deg
 
 
@@ -115,6 +116,9 @@ def lock_static(poses: np.ndarray, anchor: int) -> np.ndarray:
     return np.repeat(poses[anchor][None], len(poses), axis=0)
 
 
+# Open3D's reductions in a fixed order for any caller, not only the pipeline (which holds the same limit):
+# called directly, coloured ICP on a spinning striped cylinder gave median errors of 1.7-2.1 deg run to run
+@open3d_single_threaded()
 def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: int, pose_anchor: np.ndarray, *,
                    config: TrackConfig = TrackConfig()) -> TrackResult:
     """Track one object through the sequence from its anchor pose (paper eq. 8-9).
