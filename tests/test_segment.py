@@ -546,3 +546,31 @@ def test_the_anchor_is_where_an_object_hidden_in_most_frames_is_seen_whole():
     took, anchor, ratio = _anchor_of(seq, camera, masks, [{t: masks[t] for t in range(T)}, {t: front[t] for t in range(T)}])
     assert ratio[4] > 1.25 and ratio[5] > 1.25  # the old extent rule alone left the whole views out
     assert took.max() < 0.1 and anchor in (4, 5)
+
+
+def test_the_table_seen_through_a_mug_handle_is_not_the_mug():
+    # the hole of the handle's loop lies behind the handle all round its edge: it stays open. Filled, the table
+    # seen through it joined the mug where their colours are alike (suite 4d seed 10: a brown checker through a
+    # red mug's handle; here a mug of the table's colour), the mask's outline drew a blob where the handle is a
+    # loop, and the tracker pulled the handle onto it. A tray's or a cup's floor, level with the table but meeting
+    # its far wall without a step, is still filled
+    from scipy import ndimage
+
+    from ovow.synth.assets import library_asset
+
+    shape = library_asset("mug", np.random.default_rng(0)).mesh
+    seq, camera = _film([(Mesh(shape.vertices, shape.faces), _still(make_pose(t=[0.0, 0.0, shape.extents[2] / 2])))],
+                        [[130, 115, 95]], size=512)
+    truth = seq[0].mask == 1
+    loop = ndimage.binary_fill_holes(truth) & ~truth
+    assert loop.sum() > 30  # the loop is seen open
+    dec = decompose(_without_masks(seq), camera)
+    assert len(dec.tracks) == 1
+    mask = dec.tracks[0].masks[0]
+    assert (mask & loop).sum() < 0.1 * loop.sum(), ((mask & loop).sum(), loop.sum())
+    assert _iou(mask, truth) > 0.9
+    shape = library_asset("tray", np.random.default_rng(0)).mesh
+    seq, camera = _film([(Mesh(shape.vertices, shape.faces), _still(make_pose(t=[0.0, 0.0, shape.extents[2] / 2])))],
+                        [[130, 115, 95]], size=512)
+    dec = decompose(_without_masks(seq), camera)
+    assert len(dec.tracks) == 1 and _iou(dec.tracks[0].masks[0], seq[0].mask == 1) > 0.9

@@ -110,6 +110,8 @@ def _crease(cam_pts: np.ndarray, normals: np.ndarray, k: int, cos_tol: float, mi
 #: CIELAB weights when colours are compared: lightness counts half (shading makes one object light and
 #: dark; chroma tells two objects apart)
 LAB_WEIGHT = np.array([0.5, 1.0, 1.0])
+#: share of a hole's edge pixels at a depth step above which the hole is seen through (the table through a handle)
+_SEEN_THROUGH = 0.9
 
 
 def colour_of(lab: np.ndarray) -> np.ndarray:
@@ -329,11 +331,9 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
 
     depth = cam_pts[..., 2]
     obj = _object_pixels(world, valid, depth, planes, support, cfg)
-    # flat parts enclosed by an object (a tray's floor, a cup's bottom) sit at the support's
-    # height and were taken for it; the support never shows through the middle of an object
-    obj = ndimage.binary_fill_holes(obj) & valid
-    k = cfg.normal_window
     jumps = depth_edges(np.where(valid, depth, 0.0), cfg.jump, cfg.jump_rel)
+    obj = _fill_enclosed(obj, valid, jumps, ndimage)
+    k = cfg.normal_window
     normals = _normals(cam_pts, valid, k, jumps)
     cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
     height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)
@@ -405,6 +405,26 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     labels = _join_occluded(labels, cam_pts, height, lab, cfg, ndimage)
     labels = _join_necks(labels, cam_pts, lab, cfg, ndimage)
     return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
+
+
+def _fill_enclosed(obj: np.ndarray, valid: np.ndarray, jumps: np.ndarray, ndimage) -> np.ndarray:
+    """``obj`` with the holes it encloses filled, but those seen through.
+
+    Flat parts enclosed by an object (a tray's floor, a cup's bottom) sit at the support's height
+    and were taken for it; they meet the object's far wall without a depth step. The table seen
+    through a mug's handle or a torus's hole lies behind the object all round its edge: such a hole
+    (a depth step at ``_SEEN_THROUGH`` of its edge pixels) stays open, or the mask fills the loop and
+    the tracker pulls the handle's outline onto a closed blob.
+    """
+    holes, count = ndimage.label(ndimage.binary_fill_holes(obj) & ~obj & valid)
+    if count == 0:
+        return obj
+    edge = holes * ndimage.binary_dilation(obj)
+    stepped = np.bincount(edge[jumps].ravel(), minlength=count + 1)
+    total = np.bincount(edge.ravel(), minlength=count + 1)
+    fill = np.zeros(count + 1, bool)
+    fill[1:] = stepped[1:] < _SEEN_THROUGH * np.maximum(total[1:], 1)
+    return obj | fill[holes]
 
 
 def _join_occluded(labels: np.ndarray, cam_pts: np.ndarray, height: np.ndarray, lab: np.ndarray, cfg: SegmentConfig,
