@@ -243,3 +243,36 @@ def test_a_thin_walled_bowl_finds_its_half_turn_axis(monkeypatch):
     wide, wide_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
     iou, iou_wide = _iou(mesh, pose, bowl), _iou(wide, wide_pose, bowl)
     assert iou > 0.6 and iou > iou_wide + 0.3, (iou, iou_wide)  # measured 0.65 / 0.20
+
+
+def test_a_mug_body_is_revolved_and_its_handle_not_copied_behind_it():
+    """A mug seen with its handle in view: the handle leaves H at every test angle, the body at none. Left out
+    as an appendage, the body passes the revolution test; with the half turn alone the handle was copied onto
+    the hidden back (suite 4d seed 10: a 5 cm fin that the tracker kept out of sight by turning the mug)."""
+    import trimesh
+
+    from ovow.synth.assets import library_asset
+
+    shape = library_asset("mug", np.random.default_rng(0)).mesh
+    # the library mug's axis and handle, before centring on the bounding box: handle along +x
+    axis_x = shape.vertices[:, 0].min() + 0.04
+    yaw = np.radians(80.0)  # the handle points 60 degrees to the side of the camera (azimuth 20)
+    pose = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1])
+    pose[:3, 3] = pose[:3, :3] @ [-axis_x, 0.0, 0.0] + [0.0, 0.0, shape.extents[2] / 2]
+    mug = Mesh(transform(np.asarray(shape.vertices), pose), np.asarray(shape.faces))
+    camera = _camera(target=(0.0, 0.0, 0.05), distance=0.5)
+    seq, masks = _view([mug], camera)
+    mesh, mesh_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    plain, plain_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                         config=MeshConfig(revolution_max_appendage=0.0))
+    assert mesh.watertight
+    iou, iou_plain = _iou(mesh, mesh_pose, mug), _iou(plain, plain_pose, mug)
+    # what sticks out of the body (radius 4 cm) on the side away from the handle: a copy of the handle (measured
+    # 2.6 mm, the smoothing of the rim, against 14 mm)
+    def fin(m, p):
+        v = transform(m.vertices, p)[:, :2]
+        away = v @ [np.cos(yaw), np.sin(yaw)] < 0.0
+        return float(np.linalg.norm(v[away], axis=1).max()) - 0.04
+
+    assert fin(mesh, mesh_pose) < 0.005 < 0.01 < fin(plain, plain_pose), (fin(mesh, mesh_pose), fin(plain, plain_pose))
+    assert iou > iou_plain + 0.15, (iou, iou_plain)  # measured 0.63 against 0.34

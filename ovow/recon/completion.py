@@ -50,6 +50,8 @@ log = logging.getLogger("ovow.recon")
 
 #: rotations (degrees) at which the observed surface is tested for revolution symmetry
 _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+#: a surface point whose turned copies leave ``H`` at this many of the test angles is off every ring (a handle)
+_APPENDAGE_ANGLES = 4
 #: surface points this far round behind the axis (cosine of the angle from the camera's side) are a far
 #: wall's inside seen through an opening (a vase's shoulder is seen to -0.24)
 _FAR_WALL_COS = -0.5
@@ -102,9 +104,9 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
-        violation = max(_violation(grid, tolerant, _rotate(probe_s, axis, up, np.radians(a)))
-                        for a in _REVOLUTION_TEST_ANGLES)
-        log.debug("revolution test: %.1f %% of the rotated surface leaves H", 100 * violation)
+        violation, appendage = _revolution_violation(grid, tolerant, probe_s, axis, up, config)
+        log.debug("revolution test: %.1f %% of the rotated surface leaves H (%.1f %% left out as an appendage)",
+                  100 * violation, 100 * appendage)
         if violation <= config.revolution_max_violation:
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
@@ -128,10 +130,25 @@ def _rotate(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray, angle: f
     return axis_point + along + np.cos(angle) * ortho + np.sin(angle) * np.cross(up, ortho)
 
 
-def _violation(grid, table: np.ndarray, points: np.ndarray) -> float:
-    """Fraction of ``points`` that land outside ``table`` (outside the grid counts as outside)."""
-    flat, inside = grid.lookup(points)
-    return 1.0 - float((inside & table[flat]).mean())
+def _revolution_violation(grid, tolerant: np.ndarray, probe: np.ndarray, axis: np.ndarray, up: np.ndarray,
+                          config) -> tuple[float, float]:
+    """How far the surface probe (P, 3) is from a surface of revolution about ``axis``: the largest share,
+    over the test angles, of turned points that leave ``tolerant``; and the share of the probe left out of
+    that count as a seen appendage.
+
+    A mug's handle leaves ``H`` at almost every angle while its body never does: the points that leave
+    it at most of the angles (``_APPENDAGE_ANGLES``) are left out, when they are at most
+    ``revolution_max_appendage`` of the probe. On a box the corners fail at every angle too, but so do
+    most of its faces at some angle, so the rest still fails the test.
+    """
+    outside = np.empty((len(_REVOLUTION_TEST_ANGLES), len(probe)), bool)
+    for k, angle in enumerate(_REVOLUTION_TEST_ANGLES):
+        flat, inside = grid.lookup(_rotate(probe, axis, up, np.radians(angle)))
+        outside[k] = ~(inside & tolerant[flat])
+    appendage = outside.sum(axis=0) >= _APPENDAGE_ANGLES
+    if appendage.mean() > config.revolution_max_appendage or appendage.all():
+        appendage[:] = False
+    return float(outside[:, ~appendage].mean(axis=1).max()), float(appendage.mean())
 
 
 def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> np.ndarray:
