@@ -172,3 +172,24 @@ def test_free_space_along_the_outline_is_not_counted():
                                     anchor=0)
     _, inner, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, anchor=0)
     assert edge[1:].min() > 0.02 and inner[1:].max() < 0.005, (edge, inner)
+
+
+def test_frames_that_repeat_the_last_one_are_fitted_once(monkeypatch):
+    # a still ball under a still camera at a kept pose: every frame repeats the first exactly, so it is fitted
+    # once and the others take its residual; a ball being squashed is fitted at every frame that differs
+    import ovow.recon.motion as motion
+
+    fits = []
+    fit = motion._fit
+    monkeypatch.setattr(motion, "_fit", lambda *a: fits.append(1) or fit(*a))
+    for squash in (0.0, 0.25):
+        seq, camera, masks, verts, faces, centre = _ball_video(10, squash)
+        poses = np.tile(make_pose(t=centre), (10, 1, 1))
+        fits.clear()
+        distance, free, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, anchor=0)
+        repeats = sum(np.array_equal(seq[t].depth, seq[t - 1].depth) for t in range(1, 10))
+        if squash:
+            assert 0 < repeats < 9 and len(fits) >= 10 - repeats, (repeats, len(fits))
+        else:
+            assert repeats == 9 and len(fits) == 1
+            assert np.all(distance == distance[0]) and np.all(free == free[0])

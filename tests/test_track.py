@@ -272,3 +272,35 @@ def test_colour_sees_the_spin_geometry_cannot():
     # without colour the spin is blind to ICP: the pose keeps its prediction and falls behind
     r_blind = _spinning_cylinder(12, 2.0)
     assert r_blind.max() > 10.0, r_blind
+
+
+def test_a_still_object_keeps_its_pose_without_registering_and_a_slow_slide_is_still_followed(monkeypatch):
+    # a box standing still for 10 frames, then sliding 0.4 mm a frame: each frame changes less than
+    # still_depth_tol from the one before, but the hold compares with the last registered frame, so the
+    # slide is registered once it adds up, and followed as closely as registering every frame does
+    import trimesh
+
+    import ovow.recon.track as track
+
+    T = 30
+    mesh = _box()
+    poses = np.stack([make_pose(t=[0.0004 * max(t - 10, 0), 0.0, 0.025]) for t in range(T)])
+    slab = trimesh.creation.box([3.0, 3.0, 0.02])
+    slab.apply_translation([0, 0, -0.01])
+    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
+    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at([0.0, -0.45, 0.5], [0, 0, 0])[None], T, 0), 160, 160)
+    seq = render_rgbd([mesh, Mesh(slab.vertices, slab.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
+                      camera)
+    masks = np.stack([f.mask == 1 for f in seq])
+    calls = []
+    icp = track._Registrar.icp
+    monkeypatch.setattr(track._Registrar, "icp", lambda self, obs, T_cam, **kw: calls.append(1) or icp(self, obs, T_cam, **kw))
+    held = track_instance(seq, camera, masks, mesh, 0, poses[0])
+    n_held = len(calls)
+    calls.clear()
+    every = track_instance(seq, camera, masks, mesh, 0, poses[0], config=TrackConfig(still_share=0.0))
+    # nothing registered while still: frames 1-9 keep the anchor's refined pose (frame 0 keeps the given one)
+    assert np.array_equal(held.poses[1:10], np.repeat(held.poses[1:2], 9, 0))
+    assert n_held < len(calls) - 8, (n_held, len(calls))
+    t_held, t_every = _errors(held, poses)[0], _errors(every, poses)[0]
+    assert t_held.max() < 0.002 and t_held.max() < t_every.max() + 0.001, (t_held.max(), t_every.max())

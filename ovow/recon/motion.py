@@ -267,8 +267,14 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     eye_anchor = (invert_se3(poses[anchor]) @ camera.camera_to_world(anchor))[:3, 3]
     distance, free = np.full(T, np.nan), np.full(T, np.nan)
     rng = np.random.default_rng(0)
-    for t in range(T):
-        distance[t], free[t] = _fit(scene, seq[t].depth, masks[t], camera.K[t], camera.camera_to_world(t), poses[t],
+    last = None  # the previous frame's inputs: a frame that repeats them exactly (a still object under a still
+    for t in range(T):  # camera, where the tracker kept the pose) fits exactly as it did
+        view = (seq[t].depth, masks[t], camera.K[t], camera.world_to_camera[t], poses[t])
+        if last is not None and all(np.array_equal(a, b) for a, b in zip(view, last)):
+            distance[t], free[t] = distance[t - 1], free[t - 1]
+            continue
+        last = view
+        distance[t], free[t] = _fit(scene, view[0], masks[t], camera.K[t], camera.camera_to_world(t), poses[t],
                                     vertices, eye_anchor, config, rng)
     near = np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.anchor_fit_radius
     near[anchor] = False

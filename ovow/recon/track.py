@@ -36,6 +36,11 @@ ICP (Open3D): a coarse point-to-plane pass, then fine passes.
   from call to call, which a track grew into a centimetre where neither geometry nor texture
   decides a motion (suite 4d seeds 9 and 11, still cameras). A track repeats bit for bit.
 - Frames where the object is not seen keep the last pose (and restart the velocity).
+- A frame that shows the object as the last registered frame did (the same camera, and nearly
+  every masked pixel's depth and colour as they were: ``still_share``) keeps that frame's pose
+  without registering: a still object under a still camera costs one registration, not one a
+  frame. An object that just came to rest is registered until its pose settles; a sensor's depth
+  noise changes too many pixels for the rule, and such frames are registered as before.
 
 World poses follow eq. 9: ``T_w = inv(E_t) @ T_cam``. Static pose locking (eq. 10) is the
 pipeline's decision; :func:`lock_static` does it.
@@ -89,6 +94,13 @@ class TrackConfig:
     fpfh_voxel_fraction: float = 0.03  #: FPFH down-sampling voxel, fraction of the mesh diagonal (0.05+ confuses box faces)
     ransac_iterations: int = 50000  #: RANSAC trials of the global registration
     pick_margin: float = 0.05  #: after a re-registration, candidates this close to the best fitness go to the one nearest the prediction
+    #: share of the mask's pixels that may change (see below) for a frame to keep the pose of the last registered
+    #: frame without registering: a still object under a still camera. Compared with the last registered frame,
+    #: not the previous one, so changes under the tolerances cannot add up; 0: every frame is registered. A
+    #: sensor's depth noise (1-2 mm) changes most pixels: such frames are registered as before
+    still_share: float = 0.01
+    still_depth_tol: float = 0.001  #: m; a pixel whose depth moved more than this changed
+    still_colour_tol: float = 0.05  #: a pixel whose luminance (0-1) moved more than this changed (a spin colour shows)
     max_turn_deg: float = 45.0  #: a re-registered pose turning farther than this from the prediction is taken only if no other is left (a frame is 1/30 s: a mug does not flip in one)
     seed: int = 0  #: seeds the surface sampling and RANSAC (see the module notes on repeatability)
 
@@ -169,6 +181,9 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
     order = [range(anchor + 1, T), range(anchor - 1, -1, -1)]
     frames = progress([t for r in order for t in r], "tracking", total=T - 1)
     history = {+1: [anchor], -1: [anchor]}
+    # per direction, the last frame registered, its view, and whether registering it left the pose where the frame
+    # before had it (converged: an object that just came to rest is registered again until its pose settles)
+    registered = {+1: (anchor, obs, True), -1: (anchor, obs, True)}
     for t in frames:
         step = 1 if t > anchor else -1
         past = history[step]
@@ -177,6 +192,13 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
         if obs is None:  # unseen: hold the pose, forget the velocity
             poses[t] = prev
             history[step] = [t]
+            continue
+        t_ref, obs_ref, settled = registered[step]
+        if settled and t_ref == past[-1] and _unchanged(obs, obs_ref, camera, t, t_ref, config):
+            # a still object under a still camera: the frame shows what the last registered one showed
+            poses[t], fitness[t], rmse[t] = prev, fitness[t_ref], rmse[t_ref]
+            past.append(t)
+            registered[step] = (t, obs_ref, True)
             continue
         # constant velocity in world: the last frame-to-frame motion, applied once more
         velocity = np.eye(4) if len(past) < 2 else prev @ invert_se3(poses[past[-2]])
@@ -194,6 +216,9 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
         poses[t] = invert_se3(E) @ T_cam
         _orthonormalize(poses[t])
         fitness[t], rmse[t] = fit, err
+        step_motion = np.linalg.norm(poses[t][:3, 3] - prev[:3, 3]) + 0.5 * reg.diag * np.radians(
+            rotation_angle_deg(poses[t][:3, :3] @ prev[:3, :3].T))
+        registered[step] = (t, obs, bool(step_motion <= _SETTLED * config.still_depth_tol))
         if lost:  # the motion broke: do not extrapolate across it
             history[step] = [t]
         else:
@@ -201,6 +226,29 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
     poses = poses @ bias
     poses[anchor] = np.asarray(pose_anchor, np.float64)
     return TrackResult(poses, fitness, rmse, sorted(rereg))  # backward frames were appended after forward ones
+
+
+#: a registration that moved the pose by less than this share of ``still_depth_tol`` (at the object's size) settled it
+_SETTLED = 0.25
+
+
+def _unchanged(obs: _Observation, ref: _Observation | None, camera: Camera, t: int, t_ref: int,
+               config: TrackConfig) -> bool:
+    """Whether frame ``t`` shows the object as frame ``t_ref`` did: the same camera, and at most
+    ``still_share`` of the mask's pixels changed (in one mask only, or their depth moved by more than
+    ``still_depth_tol``, or their luminance by more than ``still_colour_tol``, or they gained or lost
+    their depth reading)."""
+    if ref is None or config.still_share <= 0:
+        return False
+    if not (np.array_equal(camera.world_to_camera[t], camera.world_to_camera[t_ref])
+            and np.array_equal(camera.K[t], camera.K[t_ref])):
+        return False
+    both = obs.mask & ref.mask
+    d, d_ref = obs.depth[both], ref.depth[both]
+    luma = np.abs((obs.colour[both] - ref.colour[both]) @ _LUMA)
+    moved = ((d > 0) != (d_ref > 0)) | (np.abs(d - d_ref) > config.still_depth_tol) | (luma > config.still_colour_tol)
+    changed = int((obs.mask ^ ref.mask).sum()) + int(moved.sum())
+    return changed <= config.still_share * max(int(obs.mask.sum()), 1) and both.sum() >= config.min_observed
 
 
 def _pick(candidates: list[tuple[np.ndarray, float, float]], guess: np.ndarray, margin: float, max_turn_deg: float
