@@ -276,3 +276,18 @@ def test_a_mug_body_is_revolved_and_its_handle_not_copied_behind_it():
 
     assert fin(mesh, mesh_pose) < 0.005 < 0.01 < fin(plain, plain_pose), (fin(mesh, mesh_pose), fin(plain, plain_pose))
     assert iou > iou_plain + 0.15, (iou, iou_plain)  # measured 0.63 against 0.34
+
+
+@pytest.mark.parametrize("yaw", [0.0, 30.0])
+def test_a_square_tile_is_not_taken_for_a_mug(yaw):
+    """A square box's corners leave H at the four odd multiples of 45 deg only (a quarter turn maps it onto
+    itself): they are no appendage, and the tile is not revolved into a disc."""
+    import trimesh
+
+    tile = _box([0.1, 0.1, 0.01])
+    tile = Mesh(transform(tile.vertices, trimesh.transformations.rotation_matrix(np.radians(yaw), [0, 0, 1])), tile.faces)
+    camera = _camera(target=(0.0, 0.0, 0.005))
+    seq, masks = _view([tile], camera)
+    mesh, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    plain, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), config=MeshConfig(revolution_max_appendage=0.0))
+    assert np.array_equal(mesh.faces, plain.faces) and np.allclose(mesh.vertices, plain.vertices)

@@ -569,8 +569,9 @@ def test_the_table_seen_through_a_mug_handle_is_not_the_mug():
     mask = dec.tracks[0].masks[0]
     assert (mask & loop).sum() < 0.1 * loop.sum(), ((mask & loop).sum(), loop.sum())
     assert _iou(mask, truth) > 0.9
-    shape = library_asset("tray", np.random.default_rng(0)).mesh
-    seq, camera = _film([(Mesh(shape.vertices, shape.faces), _still(make_pose(t=[0.0, 0.0, shape.extents[2] / 2])))],
-                        [[130, 115, 95]], size=512)
-    dec = decompose(_without_masks(seq), camera)
-    assert len(dec.tracks) == 1 and _iou(dec.tracks[0].masks[0], seq[0].mask == 1) > 0.9
+    for noun in ("tray", "bowl"):
+        shape = library_asset(noun, np.random.default_rng(0)).mesh
+        seq, camera = _film([(Mesh(shape.vertices, shape.faces), _still(make_pose(t=[0.0, 0.0, shape.extents[2] / 2])))],
+                            [[130, 115, 95]], size=512)
+        dec = decompose(_without_masks(seq), camera)
+        assert len(dec.tracks) == 1 and _iou(dec.tracks[0].masks[0], seq[0].mask == 1) > 0.9, noun

@@ -14,7 +14,8 @@ objects resting on a support remove them, each only where the seen surface agree
    revolution: rotating the observed surface by any angle about the axis keeps it in ``H``. When
    it does (``revolution_max_violation``), a voxel stays only when its ring about the axis is in
    ``H``: free space seen on part of a ring (``revolution_free_fraction``: the inside of a cup's
-   far wall) empties the whole ring.
+   far wall) empties the whole ring. A seen appendage that leaves ``H`` at most angles (a mug's
+   handle, ``revolution_max_appendage``) is left out of the test; the band keeps it.
    In the ``(radius, height)`` profile, free space seen inside a wall (a cavity opening: the
    profile has seen wall further out at that height) is continued downwards through the part
    no view could see -- the cup's interior hidden behind its near wall -- down to the first
@@ -50,7 +51,8 @@ log = logging.getLogger("ovow.recon")
 
 #: rotations (degrees) at which the observed surface is tested for revolution symmetry
 _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
-#: a surface point whose turned copies leave ``H`` at this many of the test angles is off every ring (a handle)
+#: a surface point whose turned copies leave ``H`` at this many of the test angles, a quarter turn among them, is off
+#: every ring (a handle)
 _APPENDAGE_ANGLES = 4
 #: surface points this far round behind the axis (cosine of the angle from the camera's side) are a far
 #: wall's inside seen through an opening (a vase's shoulder is seen to -0.24)
@@ -104,9 +106,9 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
-        violation, appendage = _revolution_violation(grid, tolerant, probe_s, axis, up, config)
-        log.debug("revolution test: %.1f %% of the rotated surface leaves H (%.1f %% left out as an appendage)",
-                  100 * violation, 100 * appendage)
+        violation, appendage, left_out = _revolution_violation(grid, tolerant, probe_s, axis, up, config)
+        log.debug("revolution test: %.1f %% of the rotated surface leaves H (appendage %.1f %% of it, %s)",
+                  100 * violation, 100 * appendage, "left out" if left_out else "counted")
         if violation <= config.revolution_max_violation:
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
@@ -131,24 +133,27 @@ def _rotate(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray, angle: f
 
 
 def _revolution_violation(grid, tolerant: np.ndarray, probe: np.ndarray, axis: np.ndarray, up: np.ndarray,
-                          config) -> tuple[float, float]:
+                          config) -> tuple[float, float, bool]:
     """How far the surface probe (P, 3) is from a surface of revolution about ``axis``: the largest share,
-    over the test angles, of turned points that leave ``tolerant``; and the share of the probe left out of
-    that count as a seen appendage.
+    over the test angles, of turned points that leave ``tolerant``; the share of the probe that is a seen
+    appendage; and whether it was left out of that count.
 
-    A mug's handle leaves ``H`` at almost every angle while its body never does: the points that leave
-    it at most of the angles (``_APPENDAGE_ANGLES``) are left out, when they are at most
-    ``revolution_max_appendage`` of the probe. On a box the corners fail at every angle too, but so do
-    most of its faces at some angle, so the rest still fails the test.
+    A mug's handle leaves ``H`` at most of the angles, quarter turns included, while its body never does:
+    those points (``_APPENDAGE_ANGLES``) are left out when they are at most ``revolution_max_appendage`` of
+    the probe. A square box's corners fail at the four odd multiples of 45 deg only (a quarter turn maps the
+    box onto itself), so they are no appendage; on an oblong box most of the faces fail at some angle too,
+    so the rest still fails the test.
     """
     outside = np.empty((len(_REVOLUTION_TEST_ANGLES), len(probe)), bool)
     for k, angle in enumerate(_REVOLUTION_TEST_ANGLES):
         flat, inside = grid.lookup(_rotate(probe, axis, up, np.radians(angle)))
         outside[k] = ~(inside & tolerant[flat])
-    appendage = outside.sum(axis=0) >= _APPENDAGE_ANGLES
-    if appendage.mean() > config.revolution_max_appendage or appendage.all():
-        appendage[:] = False
-    return float(outside[:, ~appendage].mean(axis=1).max()), float(appendage.mean())
+    quarter = [k for k, angle in enumerate(_REVOLUTION_TEST_ANGLES) if angle % 90.0 == 0.0]
+    appendage = (outside.sum(axis=0) >= _APPENDAGE_ANGLES) & outside[quarter].any(axis=0)
+    share = float(appendage.mean())
+    used = 0.0 < share <= config.revolution_max_appendage
+    rest = outside[:, ~appendage] if used else outside
+    return float(rest.mean(axis=1).max()), share, used
 
 
 def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> np.ndarray:

@@ -331,9 +331,9 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
 
     depth = cam_pts[..., 2]
     obj = _object_pixels(world, valid, depth, planes, support, cfg)
-    jumps = depth_edges(np.where(valid, depth, 0.0), cfg.jump, cfg.jump_rel)
-    obj = _fill_enclosed(obj, valid, jumps, ndimage)
+    obj = _fill_enclosed(obj, valid, depth, cfg, ndimage)
     k = cfg.normal_window
+    jumps = depth_edges(np.where(valid, depth, 0.0), cfg.jump, cfg.jump_rel)
     normals = _normals(cam_pts, valid, k, jumps)
     cut = jumps | _crease(cam_pts, normals, k, np.cos(np.radians(cfg.crease_deg)), cfg.crease_min_length)
     height = support.distance(world.reshape(-1, 3)).reshape(depth.shape)
@@ -407,23 +407,29 @@ def frame_components(world: np.ndarray, cam_pts: np.ndarray, color: np.ndarray, 
     return _fill_floors(labels, valid & (height < cfg.core_height), lab, cfg, ndimage)
 
 
-def _fill_enclosed(obj: np.ndarray, valid: np.ndarray, jumps: np.ndarray, ndimage) -> np.ndarray:
+def _fill_enclosed(obj: np.ndarray, valid: np.ndarray, depth: np.ndarray, cfg: SegmentConfig, ndimage) -> np.ndarray:
     """``obj`` with the holes it encloses filled, but those seen through.
 
     Flat parts enclosed by an object (a tray's floor, a cup's bottom) sit at the support's height
     and were taken for it; they meet the object's far wall without a depth step. The table seen
-    through a mug's handle or a torus's hole lies behind the object all round its edge: such a hole
-    (a depth step at ``_SEEN_THROUGH`` of its edge pixels) stays open, or the mask fills the loop and
-    the tracker pulls the handle's outline onto a closed blob.
+    through a mug's handle lies behind the handle all round: such a hole (a depth step of more than
+    ``jump`` + ``jump_rel`` x depth to the object pixel beside it at ``_SEEN_THROUGH`` of its edge
+    pixels) stays open, or the mask fills the loop and the tracker pulls the handle's outline onto a
+    closed blob.
     """
     holes, count = ndimage.label(ndimage.binary_fill_holes(obj) & ~obj & valid)
     if count == 0:
         return obj
-    edge = holes * ndimage.binary_dilation(obj)
-    stepped = np.bincount(edge[jumps].ravel(), minlength=count + 1)
-    total = np.bincount(edge.ravel(), minlength=count + 1)
-    fill = np.zeros(count + 1, bool)
-    fill[1:] = stepped[1:] < _SEEN_THROUGH * np.maximum(total[1:], 1)
+    tol = cfg.jump + cfg.jump_rel * depth
+    edge, stepped = np.zeros(obj.shape, bool), np.zeros(obj.shape, bool)
+    # an enclosed hole never reaches the image border, so the wrap of np.roll never pairs its pixels
+    for axis, shift in ((0, 1), (0, -1), (1, 1), (1, -1)):
+        beside = (holes > 0) & np.roll(obj, shift, axis)
+        edge |= beside
+        stepped |= beside & (np.abs(depth - np.roll(depth, shift, axis)) > np.minimum(tol, np.roll(tol, shift, axis)))
+    total = np.bincount(holes[edge], minlength=count + 1)
+    fill = np.bincount(holes[stepped], minlength=count + 1) < _SEEN_THROUGH * np.maximum(total, 1)
+    fill[0] = False
     return obj | fill[holes]
 
 

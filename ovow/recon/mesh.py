@@ -93,10 +93,11 @@ class MeshConfig:
     #: revolution is used when the rotated observed surface leaves H at most this often (measured:
     #: revolved shapes 0-3 %; boxes, books, trays, brackets, dumbbells 27-88 %)
     revolution_max_violation: float = 0.1
-    #: ... leaving out surface that leaves H at most test angles (a mug's handle: 8-9 % of the seen surface),
-    #: when it is at most this share of it: the body of a mug with its handle in view is a surface of revolution
-    #: (12 % violation with the handle, 5-6 % without), while boxes, boards and brackets leave 11 % or more of
-    #: their surface out that way and still fail the test without it (12-40 %)
+    #: ... leaving out surface that leaves H at most test angles, a quarter turn among them (a mug's handle: 8-9 %
+    #: of the seen surface), when it is at most this share of it: the body of a mug with its handle in view is a
+    #: surface of revolution (12 % violation with the handle, 5-6 % without). A square box's corners fail at the
+    #: odd multiples of 45 deg only and stay in the count; oblong boxes, boards and brackets leave out 11 % or
+    #: more and still fail the test without it (12-40 %)
     revolution_max_appendage: float = 0.15
     #: a ring about the axis is emptied when more than this fraction of it was seen free (not one stray voxel)
     revolution_free_fraction: float = 0.1

@@ -266,16 +266,18 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     # the anchor camera's centre in the object frame: surface facing it is what the mesh was built from
     eye_anchor = (invert_se3(poses[anchor]) @ camera.camera_to_world(anchor))[:3, 3]
     distance, free = np.full(T, np.nan), np.full(T, np.nan)
-    rng = np.random.default_rng(0)
-    last = None  # the previous frame's inputs: a frame that repeats them exactly (a still object under a still
-    for t in range(T):  # camera, where the tracker kept the pose) fits exactly as it did
+    # a frame that repeats the inputs of the last fitted one exactly (a still object under a still camera, where
+    # the tracker kept the pose) fits as it did; each frame samples its points with its own seed, so a residual
+    # does not depend on which frames before it were fitted
+    fitted = None
+    for t in range(T):
         view = (seq[t].depth, masks[t], camera.K[t], camera.world_to_camera[t], poses[t])
-        if last is not None and all(np.array_equal(a, b) for a, b in zip(view, last)):
+        if fitted is not None and all(np.array_equal(a, b) for a, b in zip(view, fitted)):
             distance[t], free[t] = distance[t - 1], free[t - 1]
             continue
-        last = view
+        fitted = view
         distance[t], free[t] = _fit(scene, view[0], masks[t], camera.K[t], camera.camera_to_world(t), poses[t],
-                                    vertices, eye_anchor, config, rng)
+                                    vertices, eye_anchor, config, np.random.default_rng((0, t)))
     near = np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.anchor_fit_radius
     near[anchor] = False
     # the anchor pose is tried only where the tracked one leaves a rise the tight thresholds would count (a
@@ -289,7 +291,7 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
     tau_still = config.tau_shape_for(float(np.linalg.norm(np.ptp(vertices, axis=0))), still=True)
     for t in np.flatnonzero(near & ((d_rise > tau_still) | (f_rise > config.tau_free_space_still))):
         d, f = _fit(scene, seq[t].depth, masks[t], camera.K[t], camera.camera_to_world(t), poses[anchor], vertices,
-                    eye_anchor, config, rng)
+                    eye_anchor, config, np.random.default_rng((0, t)))
         if d - d_ref <= tau_still and not f - f_ref > config.tau_free_space_still:  # NaN: no free-space evidence
             distance[t], free[t] = d, f
     # unit direction from the posed mesh centre (the object frame's origin) to the camera centre

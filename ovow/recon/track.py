@@ -101,6 +101,10 @@ class TrackConfig:
     still_share: float = 0.01
     still_depth_tol: float = 0.001  #: m; a pixel whose depth moved more than this changed
     still_colour_tol: float = 0.05  #: a pixel whose luminance (0-1) moved more than this changed (a spin colour shows)
+    #: m; a registration that moved the pose by less than this (at the object's size) found it at rest: only then
+    #: may the next frames keep it. A mover slower than this a frame (1.5 mm/s at 30 fps) lags by up to
+    #: ``still_depth_tol`` while held
+    still_settle: float = 0.00005
     max_turn_deg: float = 45.0  #: a re-registered pose turning farther than this from the prediction is taken only if no other is left (a frame is 1/30 s: a mug does not flip in one)
     seed: int = 0  #: seeds the surface sampling and RANSAC (see the module notes on repeatability)
 
@@ -181,9 +185,10 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
     order = [range(anchor + 1, T), range(anchor - 1, -1, -1)]
     frames = progress([t for r in order for t in r], "tracking", total=T - 1)
     history = {+1: [anchor], -1: [anchor]}
-    # per direction, the last frame registered, its view, and whether registering it left the pose where the frame
-    # before had it (converged: an object that just came to rest is registered again until its pose settles)
-    registered = {+1: (anchor, obs, True), -1: (anchor, obs, True)}
+    # per direction: the last frame posed (registered or kept), the view it was last registered from, whether that
+    # registration found the object at rest (``still_settle``; an object that just came to rest is registered
+    # until its pose settles), and whether the last frame kept its pose
+    last = {+1: (anchor, obs, True, False), -1: (anchor, obs, True, False)}
     for t in frames:
         step = 1 if t > anchor else -1
         past = history[step]
@@ -193,12 +198,12 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
             poses[t] = prev
             history[step] = [t]
             continue
-        t_ref, obs_ref, settled = registered[step]
-        if settled and t_ref == past[-1] and _unchanged(obs, obs_ref, camera, t, t_ref, config):
+        t_last, obs_registered, settled, kept = last[step]
+        if settled and t_last == past[-1] and _unchanged(obs, obs_registered, camera, t, t_last, config):
             # a still object under a still camera: the frame shows what the last registered one showed
-            poses[t], fitness[t], rmse[t] = prev, fitness[t_ref], rmse[t_ref]
+            poses[t], fitness[t], rmse[t] = prev, fitness[t_last], rmse[t_last]
             past.append(t)
-            registered[step] = (t, obs_ref, True)
+            last[step] = (t, obs_registered, True, True)
             continue
         # constant velocity in world: the last frame-to-frame motion, applied once more
         velocity = np.eye(4) if len(past) < 2 else prev @ invert_se3(poses[past[-2]])
@@ -216,20 +221,18 @@ def track_instance(seq, camera: Camera, masks: np.ndarray, mesh: Mesh, anchor: i
         poses[t] = invert_se3(E) @ T_cam
         _orthonormalize(poses[t])
         fitness[t], rmse[t] = fit, err
-        step_motion = np.linalg.norm(poses[t][:3, 3] - prev[:3, 3]) + 0.5 * reg.diag * np.radians(
+        moved = np.linalg.norm(poses[t][:3, 3] - prev[:3, 3]) + 0.5 * reg.diag * np.radians(
             rotation_angle_deg(poses[t][:3, :3] @ prev[:3, :3].T))
-        registered[step] = (t, obs, bool(step_motion <= _SETTLED * config.still_depth_tol))
-        if lost:  # the motion broke: do not extrapolate across it
+        last[step] = (t, obs, bool(moved <= config.still_settle), False)
+        # the motion broke (lost), or this registration found the motion of all the frames kept before it:
+        # neither is one frame's velocity to extrapolate
+        if lost or kept:
             history[step] = [t]
         else:
             past.append(t)
     poses = poses @ bias
     poses[anchor] = np.asarray(pose_anchor, np.float64)
     return TrackResult(poses, fitness, rmse, sorted(rereg))  # backward frames were appended after forward ones
-
-
-#: a registration that moved the pose by less than this share of ``still_depth_tol`` (at the object's size) settled it
-_SETTLED = 0.25
 
 
 def _unchanged(obs: _Observation, ref: _Observation | None, camera: Camera, t: int, t_ref: int,
