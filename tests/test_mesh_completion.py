@@ -54,6 +54,15 @@ def _view(meshes, camera):
     return seq, lambda k: np.stack([f.mask == k + 1 for f in seq])
 
 
+def _with_and_without(seq, camera, mask, truth: Mesh, **variant) -> tuple:
+    """Meshes of one view with the default config and with ``variant`` changed, and their IoUs with ``truth``:
+    (mesh, pose, iou, other, other_pose, other_iou)."""
+    mesh, pose = reconstruct_mesh(seq, camera, mask, 0, support=Ground())
+    other, other_pose = reconstruct_mesh(seq, camera, mask, 0, support=Ground(), config=MeshConfig(**variant))
+    assert mesh.watertight
+    return mesh, pose, _iou(mesh, pose, truth), other, other_pose, _iou(other, other_pose, truth)
+
+
 def _iou(mesh: Mesh, pose, truth: Mesh) -> float:
     import manifold3d
 
@@ -186,11 +195,7 @@ def test_a_vessel_belly_is_hollow_behind_its_narrow_neck():
     flask = _vessel()
     camera = _camera(target=(0.0, 0.0, 0.06), elevation=50.0)
     seq, masks = _view([flask], camera)
-    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
-    solid, solid_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
-                                         config=MeshConfig(vessel_max_wall=0.0))
-    assert mesh.watertight
-    iou, iou_solid = _iou(mesh, pose, flask), _iou(solid, solid_pose, flask)
+    mesh, pose, iou, _, _, iou_solid = _with_and_without(seq, camera, masks(0), flask, vessel_max_wall=0.0)
     assert iou > iou_solid + 0.1, (iou, iou_solid)
     import trimesh
 
@@ -262,11 +267,8 @@ def test_a_mug_body_is_revolved_and_its_handle_not_copied_behind_it():
     mug = Mesh(transform(np.asarray(shape.vertices), pose), np.asarray(shape.faces))
     camera = _camera(target=(0.0, 0.0, 0.05), distance=0.5)
     seq, masks = _view([mug], camera)
-    mesh, mesh_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
-    plain, plain_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
-                                         config=MeshConfig(revolution_max_appendage=0.0))
-    assert mesh.watertight
-    iou, iou_plain = _iou(mesh, mesh_pose, mug), _iou(plain, plain_pose, mug)
+    mesh, mesh_pose, iou, plain, plain_pose, iou_plain = _with_and_without(seq, camera, masks(0), mug,
+                                                                           revolution_max_appendage=0.0)
     # what sticks out of the body (radius 4 cm) on the side away from the handle: a copy of the handle (measured
     # 2.6 mm, the smoothing of the rim, against 14 mm)
     def fin(m, p):

@@ -144,6 +144,21 @@ def test_bad_inputs():
         track_instance(seq, camera, masks, mesh, 7, poses[0])
 
 
+def _filmed_on_a_table(mesh: Mesh, poses: np.ndarray, eye) -> tuple:
+    """``mesh`` at ``poses`` (T, 4, 4) on a table, filmed by a still 160 px camera at ``eye`` looking at the
+    origin; returns (seq, camera, masks)."""
+    import trimesh
+
+    T = len(poses)
+    table = trimesh.creation.box([3.0, 3.0, 0.02])
+    table.apply_translation([0, 0, -0.01])
+    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
+    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at(eye, [0, 0, 0])[None], T, 0), 160, 160)
+    seq = render_rgbd([mesh, Mesh(table.vertices, table.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
+                      camera)
+    return seq, camera, np.stack([f.mask == 1 for f in seq])
+
+
 def _flat_scene(T: int, silhouette_weight: float):
     """A thin slab turning in place, seen from almost straight above: its depth is one plane, so
     only the outline of its mask shows the turn. Returns (rotation errors (deg), result)."""
@@ -152,13 +167,7 @@ def _flat_scene(T: int, silhouette_weight: float):
     slab = trimesh.creation.box([0.14, 0.08, 0.012])
     mesh = Mesh(slab.vertices, slab.faces)
     poses = np.stack([make_pose(_yaw(0.5 * t / T), [0.0, 0.0, 0.006]) for t in range(T)])
-    table = trimesh.creation.box([3.0, 3.0, 0.02])
-    table.apply_translation([0, 0, -0.01])
-    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
-    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at([0.0, -0.03, 0.45], [0, 0, 0])[None], T, 0), 160, 160)
-    seq = render_rgbd([mesh, Mesh(table.vertices, table.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
-                      camera)
-    masks = np.stack([f.mask == 1 for f in seq])
+    seq, camera, masks = _filmed_on_a_table(mesh, poses, [0.0, -0.03, 0.45])
     result = track_instance(seq, camera, masks, mesh, 0, poses[0], config=TrackConfig(silhouette_weight=silhouette_weight))
     return _errors(result, poses)[1], result
 
@@ -278,20 +287,11 @@ def test_a_still_object_keeps_its_pose_without_registering_and_a_slow_slide_is_s
     # a box standing still for 10 frames, then sliding 0.4 mm a frame: each frame changes less than
     # still_depth_tol from the one before, but the hold compares with the last registered frame, so the
     # slide is registered once it adds up, and followed as closely as registering every frame does
-    import trimesh
-
     import ovow.recon.track as track
 
-    T = 30
     mesh = _box()
-    poses = np.stack([make_pose(t=[0.0004 * max(t - 10, 0), 0.0, 0.025]) for t in range(T)])
-    slab = trimesh.creation.box([3.0, 3.0, 0.02])
-    slab.apply_translation([0, 0, -0.01])
-    K = np.array([[190.0, 0, 79.5], [0, 190.0, 79.5], [0, 0, 1]])
-    camera = Camera(np.repeat(K[None], T, 0), np.repeat(look_at([0.0, -0.45, 0.5], [0, 0, 0])[None], T, 0), 160, 160)
-    seq = render_rgbd([mesh, Mesh(slab.vertices, slab.faces)], np.stack([poses, np.repeat(np.eye(4)[None], T, 0)]),
-                      camera)
-    masks = np.stack([f.mask == 1 for f in seq])
+    poses = np.stack([make_pose(t=[0.0004 * max(t - 10, 0), 0.0, 0.025]) for t in range(30)])
+    seq, camera, masks = _filmed_on_a_table(mesh, poses, [0.0, -0.45, 0.5])
     calls = []
     icp = track._Registrar.icp
     monkeypatch.setattr(track._Registrar, "icp", lambda self, obs, T_cam, **kw: calls.append(1) or icp(self, obs, T_cam, **kw))
