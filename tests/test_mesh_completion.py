@@ -120,19 +120,23 @@ def test_revolution_axis_and_radii_come_from_the_seen_outside(tube_view):
     assert wall == pytest.approx(0.005, abs=1e-3)
 
 
-def test_a_pipe_half_hidden_by_a_neighbour_is_still_hollow():
-    """A box in front hides the lower half of each ring behind the near wall: the hidden interior is
-    still grown (it was blocked at the first hidden voxel and the pipe came out half solid)."""
+@pytest.mark.parametrize("size, at", [([0.12, 0.03, 0.045], [0.09, 0.03, 0.0]), ([0.03, 0.12, 0.07], [0.06, 0.0, 0.0])],
+                         ids=["beside", "across"])
+def test_a_pipe_half_hidden_by_a_neighbour_is_still_hollow(size, at):
+    """A box in front hides the lower half of each ring behind the near wall (beside the axis, or across it):
+    the hidden interior is still grown, as far as without the box (it was blocked at the first hidden voxel
+    and the pipe came out half solid; then at rings hidden over half their voxels, and across the axis the
+    lower half was solid: suite deformable seed 9's tube behind a can, IoU 0.48 against 0.87 now)."""
     tube = _tube()
-    box = _box([0.12, 0.03, 0.045])
-    box = Mesh(box.vertices + [0.09, 0.03, 0.0], box.faces)
+    box = _box(size)
+    box = Mesh(box.vertices + at, box.faces)
     camera = _camera()
     seq, masks = _view([tube, box], camera)
     mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
-    blocked, blocked_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
-                                             config=MeshConfig(vessel_hidden_fraction=0.0))
-    iou, iou_blocked = _iou(mesh, pose, tube), _iou(blocked, blocked_pose, tube)
-    assert iou > 0.6 and iou > iou_blocked + 0.15, (iou, iou_blocked)  # measured 0.66 / 0.40
+    alone_seq, alone_masks = _view([tube], camera)
+    alone, alone_pose = reconstruct_mesh(alone_seq, camera, alone_masks(0), 0, support=Ground())
+    iou, iou_alone = _iou(mesh, pose, tube), _iou(alone, alone_pose, tube)
+    assert iou > 0.6 and iou > iou_alone - 0.05, (iou, iou_alone)
 
 
 def test_cup_floor_is_kept():

@@ -31,8 +31,10 @@ objects resting on a support remove them, each only where the seen surface agree
    that wall thickness inside the outermost seen surface of each height: a vase's belly, wider
    than its neck, is hollow too (:func:`_vessel_interior`). The wall is measured from the depth
    samples where the far wall's inside is seen through the opening, and the interior ends that far
-   inside the seen outside, to the voxel; rings a neighbour hides in part
-   (``vessel_hidden_fraction``) do not stop the growth.
+   inside the seen outside, to the voxel, also where a neighbour hides the outside (the wall goes on
+   straight down) and the rings behind it. Without that measurement, rings a neighbour hides over
+   ``vessel_hidden_fraction`` of their voxels stop the growth (the "opening" may be the free space
+   above a solid whose top another object hides).
 
 All keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
 were seen (a mug handle) survive; inside a vessel the band is not kept (the band of the rim's inner
@@ -350,11 +352,13 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
     hidden part of the profile, up to the wall thickness measured at the opening inside the
     outermost seen surface of each height: a vase's belly wider than its neck is hollow too.
     Applies only when that thickness is at most ``vessel_max_wall`` (a torus's hole is bounded
-    by its whole tube: not a vessel). The growth never crosses seen surface, voxels hidden by
-    another object, or the floor ``cavity_floor`` above the support.
+    by its whole tube: not a vessel). The growth never crosses seen surface or the floor
+    ``cavity_floor`` above the support; nor cells hidden by another object (``foreign``), unless the
+    wall was measured.
 
     ``outer_r`` (H,) and ``wall_r`` (see :func:`_seen_radii`), where not NaN, replace the profile's cell
-    counts: a cell is passable when its inner edge lies a wall inside the seen outside.
+    counts: a cell is passable when its inner edge lies a wall inside the seen outside (below the lowest
+    seen outside, the lowest one's).
     """
     nr = surface.shape[0]
     r = np.arange(nr)[:, None]
@@ -371,9 +375,15 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
         return np.zeros_like(opening)
     inward = r + wall < outer[None, :]
     if measured:
+        # below the lowest seen outside (a neighbour in front hides it) the wall goes on straight down
+        outer_r = _filled_down(outer_r)
         seen = np.isfinite(outer_r)
         inward[:, seen] = r * voxel < (outer_r[seen] - wall_r)[None, :]
-    passable = inward & ~surface & ~foreign & ~floor[None, :]
+    open_ = inward & ~floor[None, :]
+    if not measured:
+        # with no far wall seen, a "vessel" may be a solid whose top another object hides (a can under a tube)
+        open_ &= ~foreign
+    passable = open_ & ~surface
     grown = opening & passable
     while True:  # flood down and sideways (the profile is small: tens of cells a side)
         step = np.zeros_like(grown)
@@ -382,5 +392,21 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
         step[:-1] |= grown[1:]
         step &= passable & ~grown
         if not step.any():
-            return grown
+            break
         grown |= step
+    # the seen inside of the far wall is surface, and the growth stops a cell or two short of it: each grown
+    # row reaches out to the wall, sideways only (no leak down past a seen floor)
+    for _ in range(2):
+        step = np.zeros_like(grown)
+        step[1:] = grown[:-1]
+        grown |= step & open_
+    return grown
+
+
+def _filled_down(values: np.ndarray) -> np.ndarray:
+    """(H,) per-row values, bottom row first, with each NaN below a finite row given the nearest finite value above."""
+    out = values.copy()
+    for k in range(len(out) - 2, -1, -1):
+        if np.isnan(out[k]):
+            out[k] = out[k + 1]
+    return out

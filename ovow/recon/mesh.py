@@ -125,9 +125,11 @@ class MeshConfig:
     #: a cavity seen through an opening is grown under the whole hidden wall (a vase's belly) when the
     #: wall at the opening is at most this thick (cups, vases, pipes 4-6 mm; a torus's hole: its 2-4 cm tube)
     vessel_max_wall: float = 0.012
-    #: ... and through rings hidden by another object in at most this fraction of their voxels: a neighbour
-    #: beside a pipe hides part of each ring low down, and blocking at any hidden voxel left the lower
-    #: pipe walls 8-9 mm thick against 5 (suite 4d seed 3)
+    #: ... and, when the wall was not measured (no far wall's inside seen), through rings hidden by another
+    #: object in at most this fraction of their voxels: a neighbour beside a pipe hides part of each ring low
+    #: down, and blocking at any hidden voxel left the lower pipe walls 8-9 mm thick against 5 (suite 4d seed
+    #: 3). A measured wall is grown through hidden rings: a can in front of a tube's lower half hid most of
+    #: its rings, and the tube came out solid below it (suite deformable seed 9, IoU 0.48 -> 0.87)
     vessel_hidden_fraction: float = 0.5
     smooth_iterations: int = 6  #: Taubin smoothing passes (lambda 0.5, nu -0.53: no shrinkage)
     max_vertices: int = 5000  #: vertex budget after quadric decimation
