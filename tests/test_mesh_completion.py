@@ -41,6 +41,15 @@ def _tube(radius=0.04, height=0.09, wall=0.005, floor=0.0) -> Mesh:
     return _solid(outer - hole)
 
 
+def _tray(size=(0.19, 0.16, 0.032), wall=0.005, floor=0.005) -> Mesh:
+    """An open box (walls and floor ``wall`` and ``floor`` thick), base at z = 0."""
+    import manifold3d
+
+    outer = manifold3d.Manifold.cube(size, True).translate([0, 0, size[2] / 2])
+    inner = manifold3d.Manifold.cube([size[0] - 2 * wall, size[1] - 2 * wall, size[2]], True)
+    return _solid(outer - inner.translate([0, 0, floor + size[2] / 2]))
+
+
 def _box(size) -> Mesh:
     import manifold3d
 
@@ -139,6 +148,18 @@ def test_a_pipe_half_hidden_by_a_neighbour_is_still_hollow(size, at):
     assert iou > 0.6 and iou > iou_alone - 0.05, (iou, iou_alone)
 
 
+def test_a_trays_hidden_walls_are_as_thin_as_its_seen_ones():
+    """A tray seen over its near wall: the half turn's axis is centred on the seen rim (the least kept volume drew it
+    towards the camera) and each hidden face takes its seen twin's TSDF (it lay at the carving margin): the walls
+    behind come out 5 mm, not 8-10 (IoU 0.65 -> 0.68, volume 11.5 % -> 1.8 % over)."""
+    tray = _tray()
+    camera = _camera(target=(0.0, 0.0, 0.015), distance=0.6)
+    seq, masks = _view([tray], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    assert _iou(mesh, pose, tray) > 0.67
+    assert mesh.volume == pytest.approx(tray.volume, rel=0.05), (mesh.volume, tray.volume)
+
+
 def test_cup_floor_is_kept():
     cup = _tube(radius=0.04, height=0.09, wall=0.005, floor=0.008)
     camera = _camera()
@@ -158,11 +179,12 @@ def test_box_is_not_taken_for_a_surface_of_revolution():
                                   config=MeshConfig(revolution_completion=False))
     assert np.array_equal(with_rev.faces, without.faces)
     assert np.allclose(with_rev.vertices, without.vertices)
-    # the half-turn axis is the one with the fewest violations, not one drifted towards the camera
-    drifted, drifted_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
-                                             config=MeshConfig(symmetry_slack=0.02))
-    iou, iou_drifted = _iou(with_rev, pose, box), _iou(drifted, drifted_pose, box)
-    assert iou > 0.92 and iou > iou_drifted + 0.01, (iou, iou_drifted)
+    # among the axes with the fewest violations, the one nearest the seen footprint's centre: letting near ties
+    # compete too (symmetry_slack) does not draw it towards the camera, as the least kept volume did (0.94)
+    slack, slack_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(),
+                                         config=MeshConfig(symmetry_slack=0.02))
+    iou, iou_slack = _iou(with_rev, pose, box), _iou(slack, slack_pose, box)
+    assert iou > 0.96 and iou_slack > iou - 0.005, (iou, iou_slack)
 
 
 def test_what_rests_on_top_is_not_filled_into_the_support():

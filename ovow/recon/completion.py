@@ -8,8 +8,9 @@ objects resting on a support remove them, each only where the seen surface agree
 1. **Half turn** (every object). Most objects are symmetric under a half turn about a vertical
    axis (boxes, cylinders, bowls, bottles, balls), so the hidden side is the rotated seen side:
    keep ``H ∩ rot180(H)``. The axis is the one that maps the observed surface into ``H`` with the
-   fewest "violations" (reflected surface landing in seen free space), the least volume among
-   equally good axes: a wrong axis either maps seen surface into free space or keeps more wedge.
+   fewest "violations" (reflected surface landing in seen free space), the one nearest the centre of
+   the seen footprint among equally good axes. The mesh stage then puts each hidden face where its
+   seen twin's fused TSDF says (:func:`mirrored_tsdf`), not at the carving margin of ``H``.
 2. **Revolution** (when the surface fits it). Cans, cups, vases, tubes and cones are surfaces of
    revolution: rotating the observed surface by any angle about the axis keeps it in ``H``. When
    it does (``revolution_max_violation``), a voxel stays only when its ring about the axis is in
@@ -76,8 +77,9 @@ _AXIS_BATCH = 64
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
              surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config,
-             eye: np.ndarray | None = None, unknown: np.ndarray | None = None) -> np.ndarray:
-    """Completed occupancy (N,) bool over the grid (see module docstring).
+             eye: np.ndarray | None = None, unknown: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Completed occupancy (N,) bool over the grid (see module docstring), and the half-turn axis point (3,)
+    when the half turn alone completed it (None for a surface of revolution: its seen radii bound it already).
 
     Parameters
     ----------
@@ -103,8 +105,9 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     h_pts = grid.centers(np.flatnonzero(occ))
     probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
     probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
-    axis = _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, config.symmetry_slack)
+    axis = _half_turn_axis(grid, tolerant, probe_s, probe_h, up, config.symmetry_slack)
     keep = _half_turn_kept(grid, occ, axis, up)
+    mirror = axis
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
@@ -119,11 +122,21 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
                                          config, surface_pts, eye)
             keep &= revolved
+            mirror = None
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
     band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
     # ... and none of it inside a vessel: the band of the rim's inner face would close a narrow neck
-    return occ & (keep | (band & ~hollow))
+    return occ & (keep | (band & ~hollow)), mirror
+
+
+def mirrored_tsdf(grid, tsdf: np.ndarray, observed: np.ndarray, index: np.ndarray, axis: np.ndarray, up: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The fused TSDF at the half-turn images of voxels ``index`` (K,) about ``axis``, and whether it was observed there
+    (K,) bool: a hidden face of a symmetric object is where its seen twin is, to the TSDF's precision."""
+    flat, inside = grid.lookup(_rotate(grid.centers(index), axis, up, np.pi))
+    seen = inside & observed[flat]
+    return np.where(seen, tsdf[flat], 1.0), seen
 
 
 def _rotate(points: np.ndarray, axis_point: np.ndarray, up: np.ndarray, angle: float) -> np.ndarray:
@@ -158,21 +171,26 @@ def _revolution_violation(grid, tolerant: np.ndarray, probe: np.ndarray, axis: n
     return float(rest.mean(axis=1).max()), share, used
 
 
-def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> np.ndarray:
-    """A point of the best vertical half-turn axis: fewest violations of the surface probe ``probe_s``,
-    then least kept volume of the ``H`` probe ``probe_h``."""
+def _half_turn_axis(grid, tolerant, probe_s, probe_h, up, slack: float) -> np.ndarray:
+    """A point of the best vertical half-turn axis: fewest violations of the surface probe ``probe_s``, then
+    nearest the centre of its footprint across the support (``probe_h``, the ``H`` probe, spans the search).
 
-    def scores(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Violation and kept fractions (C,) for candidate axis points (C, 3), in batches."""
-        out = np.zeros((2, len(axes)))
+    Violations are counted to the voxel, so a box's axis is only known to a few millimetres by them; the
+    least kept volume decided among the ties before and drew the axis to the camera's side, each hidden face
+    a voxel or so inside (a tray's far wall 3 mm thick, IoU 0.75 -> 0.79); the seen footprint (a box's top, a
+    tray's rim) is centred on the axis where its extent is seen, and no nearer than it otherwise.
+    """
+
+    def scores(axes: np.ndarray) -> np.ndarray:
+        """Violation fractions (C,) for candidate axis points (C, 3), in batches."""
+        kept = np.zeros(len(axes))
         for k in range(0, len(axes), _AXIS_BATCH):
             batch = axes[k:k + _AXIS_BATCH]
-            for row, (probe, table) in enumerate(((probe_s, tolerant), (probe_h, occ))):
-                rel = probe[None] - batch[:, None]  # (C, P, 3)
-                turned = batch[:, None] + 2 * (rel @ up)[..., None] * up - rel
-                flat, inside = grid.lookup(turned.reshape(-1, 3))
-                out[row, k:k + len(batch)] = (inside & table[flat]).reshape(len(batch), -1).mean(axis=1)
-        return 1.0 - out[0], out[1]
+            rel = probe_s[None] - batch[:, None]  # (C, P, 3)
+            turned = batch[:, None] + 2 * (rel @ up)[..., None] * up - rel
+            flat, inside = grid.lookup(turned.reshape(-1, 3))
+            kept[k:k + len(batch)] = (inside & tolerant[flat]).reshape(len(batch), -1).mean(axis=1)
+        return 1.0 - kept
 
     def search(start: np.ndarray, coarse: float, count: int) -> tuple[np.ndarray, float]:
         """Coarse candidates ``count`` steps either side of ``start``, then finer around the best: (axis, violation)."""
@@ -181,18 +199,22 @@ def _half_turn_axis(grid, tolerant, occ, probe_s, probe_h, up, slack: float) -> 
             offsets = step * np.arange(-n, n + 1)
             da, db = (g.ravel() for g in np.meshgrid(offsets, offsets))
             axes = best + da[:, None] * a + db[:, None] * b
-            violation, kept = scores(axes)
+            violation = scores(axes)
             floor = violation.min() if floor is None else min(floor, violation.min())
-            admissible = violation <= floor + slack
-            best = axes[np.flatnonzero(admissible)[np.argmin(kept[admissible])]]
+            admissible = np.flatnonzero(violation <= floor + slack)
+            off = (axes[admissible] - centre) @ basis
+            best = axes[admissible[np.argmin(np.einsum('ij,ij->i', off, off))]]
         return best, float(floor)
 
     # search the axis in the plane orthogonal to up: coarse over the object (a fifth of it apart), then finer
     # around the best. A thin wall turned about an axis a centimetre off lands outside H, so that grid can
     # step over the axis: a grid of a few voxels' steps replaces it where it finds clearly fewer violations
     a, b = horizontal_basis(up)
-    span = 0.5 * float(np.ptp(probe_h @ np.stack([a, b], axis=1), axis=0).max())
+    basis = np.stack([a, b], axis=1)
+    span = 0.5 * float(np.ptp(probe_h @ basis, axis=0).max())
     start = probe_s.mean(axis=0)
+    uv = probe_s @ basis
+    centre = start + (0.5 * (uv.min(axis=0) + uv.max(axis=0)) - start @ basis) @ basis.T
     wide, v_wide = search(start, max(span / 5, grid.voxel), 5)
     step = _AXIS_FINE_VOXELS * grid.voxel
     if step * 5 >= span or v_wide <= _AXIS_FINE_GAIN:

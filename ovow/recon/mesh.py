@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ovow.errors import InputError, ReconstructionError, require
-from ovow.recon.completion import complete
+from ovow.recon.completion import complete, mirrored_tsdf
 from ovow.recon.geometry import backproject, depth_edges, project, transform, under_seen
 from ovow.recon.threads import open3d_seeded
 from ovow.scene import Camera, Ground, Mesh, edges_watertight, invert_se3, make_pose
@@ -83,8 +83,8 @@ class MeshConfig:
     consistency_tol: float = 0.01  #: a view sees "through" the anchor surface when deeper by this (m)
     max_see_through: float = 0.05  #: views seeing through more of the anchor surface than this fraction are not used
     symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
-    #: half-turn axes within this fraction of the fewest violations compete on volume (0: ties only;
-    #: 0.02 let the axis drift towards the camera, cutting 1-2 voxels off the hidden side)
+    #: half-turn axes within this fraction of the fewest violations compete on nearness to the centre of the
+    #: seen footprint (0: ties only; 0.02 let the axis drift towards the camera while the least volume decided)
     symmetry_slack: float = 0.0
     #: the completion always keeps what lies this far behind the seen surface (seen asymmetric parts)
     band_voxels: float = 2.0
@@ -195,10 +195,13 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
     if config.soft_template:
         idx = np.flatnonzero(occ)
         occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel, eye)]] = False
+    mirror = None
     if config.symmetric_completion:
-        occ = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye,
-                       unknown=unknown) | held_up
-    mesh_v, mesh_f = _surface(grid, occ, field, observed, config)
+        occ, axis = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye,
+                             unknown=unknown)
+        occ |= held_up
+        mirror = None if axis is None else (axis, up)
+    mesh_v, mesh_f = _surface(grid, occ, field, observed, config, mirror=mirror)
     colors = _vertex_colors(mesh_v, seq, camera, core, [anchor, *views], ref_to_cam, grid.voxel)
     center = 0.5 * (mesh_v.min(axis=0) + mesh_v.max(axis=0))
     mesh = Mesh(mesh_v - center, mesh_f, vertex_colors=colors)
@@ -650,8 +653,14 @@ def _below_seen_bottom(points: np.ndarray, seen: np.ndarray, up: np.ndarray, pla
 # --------------------------------------------------------------------------- surface
 
 
-def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, config: MeshConfig):
-    """Marching cubes on the completed field -> watertight, smoothed, decimated (V, 3), (F, 3)."""
+def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, config: MeshConfig,
+             mirror: tuple[np.ndarray, np.ndarray] | None = None):
+    """Marching cubes on the completed field -> watertight, smoothed, decimated (V, 3), (F, 3).
+
+    ``mirror`` (axis point, up): the half-turn of the completion; a hidden voxel near the surface takes the fused
+    TSDF of its image where that was seen and agrees with the occupancy (the far wall's outside is where the near
+    wall's is, not where the carving margin left the hidden space).
+    """
     from scipy import ndimage
 
     occ3 = occ.reshape(grid.shape)
@@ -665,6 +674,12 @@ def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarra
     t_vox = tsdf.reshape(grid.shape) * config.trunc_voxels
     use = observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0) & (np.abs(t_vox - sdf) <= 2.0)
     field = np.where(use, t_vox, sdf)
+    if mirror is not None:
+        near = np.flatnonzero((~observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0)).ravel())
+        twin, seen = mirrored_tsdf(grid, tsdf, observed, near, *mirror)
+        twin = twin * config.trunc_voxels
+        ok = seen & (np.abs(twin - sdf.ravel()[near]) <= 2.0)
+        field.reshape(-1)[near[ok]] = twin[ok]  # a view: field is a fresh contiguous array
     field = np.pad(field, 1, constant_values=10.0)  # closed surface: the border is outside
     try:
         return _clean(*_marching_cubes(field, grid.origin - grid.voxel, grid.voxel), config)
