@@ -162,6 +162,29 @@ def test_frames_where_the_object_moved_are_not_carved():
     assert iou > 0.75, iou
 
 
+def test_a_view_where_the_object_slid_half_a_centimetre_is_not_carved():
+    """Before tracking a mover is fused from the views that agree with the anchor; one where a tube slid 6 mm away
+    from the camera lies under 1 cm behind the anchor's surface and was taken, and its carving cut into the tube
+    (IoU 0.15 against 0.74; suite 4d seed 11's tube coming to a stop: first mesh 0.23 against 0.79 without the view
+    from 5 mm before, and its track and second mesh followed it down)."""
+    import trimesh
+
+    from ovow.synth.assets import _difference
+
+    tube = _difference(trimesh.creation.cylinder(radius=0.04, height=0.1, sections=64),
+                       trimesh.creation.cylinder(radius=0.035, height=0.15, sections=64))
+    tube = Mesh(tube.vertices, tube.faces)
+    poses = np.stack([make_pose(t=[0, 0, 0.05]), make_pose(t=[0.0, 0.006, 0.05])])[None]
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    camera = Camera(np.repeat(K[None], 2, axis=0), np.repeat(look_at([0.0, -0.45, 0.4], [0, 0, 0.05])[None], 2, axis=0),
+                    256, 256)
+    seq = _render([tube], poses, camera)
+    ious = {tol: _compare(*reconstruct_mesh(seq, camera, _masks(seq, 0), 0, support=Ground(),
+                                            config=MeshConfig(consistency_tol=tol)), tube, poses[0, 0])[0]
+            for tol in (MeshConfig().consistency_tol, 0.01)}
+    assert ious[MeshConfig().consistency_tol] > 0.7 and ious[0.01] < 0.3, ious
+
+
 def test_render_depth_matches_geometry():
     scene = toy_scene(n_frames=1, motion="static", n_objects=1, seed=0, size=64)
     inst = scene.instances[0]

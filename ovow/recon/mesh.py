@@ -80,7 +80,9 @@ class MeshConfig:
     #: 1-3 px (suite 4d seed 2, no masks: 99 % of the can's pixels of the book within 3 px of the book's
     #: mask), and those pixels of a can standing on a book raised the book's top into the can
     boundary_ring_px: int = 3
-    consistency_tol: float = 0.01  #: a view sees "through" the anchor surface when deeper by this (m)
+    #: m: a view sees "through" the anchor surface when deeper by this. 1 cm took the view of a tube that had slid
+    #: 5 mm since, and its carving cut the tube's first mesh (suite 4d seed 11, before tracking: IoU 0.23 -> 0.79)
+    consistency_tol: float = 0.005
     max_see_through: float = 0.05  #: views seeing through more of the anchor surface than this fraction are not used
     symmetric_completion: bool = True  #: complete the hidden side by a half turn about a vertical axis
     #: half-turn axes within this fraction of the fewest violations compete on nearness to the centre of the
