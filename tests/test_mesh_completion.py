@@ -276,6 +276,21 @@ def test_a_thin_walled_bowl_finds_its_half_turn_axis(monkeypatch):
     assert iou > 0.6 and iou > iou_wide + 0.3, (iou, iou_wide)  # measured 0.65 / 0.20
 
 
+def test_a_bowls_underside_is_not_cut_away():
+    """Seen from 30 deg a bowl hides its own underside, which curves in below its belly: continued straight down
+    from the lowest seen outside (as where a neighbour hides a pipe's), the interior cut through it and the bowl's
+    remains began 14 mm above the table (suite deformable seeds 4 and 5: dropped onto it, IoU 0.71 -> 0.08)."""
+    from ovow.synth.assets import _bowl
+
+    m = _bowl(np.random.default_rng(1))
+    bowl = Mesh(np.asarray(m.vertices), np.asarray(m.faces))
+    camera = _camera(target=(0.0, 0.0, 0.03), distance=0.5, elevation=30.0)
+    seq, masks = _view([bowl], camera)
+    mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    assert transform(mesh.vertices, pose)[:, 2].min() < 0.002
+    assert _iou(mesh, pose, bowl) > 0.75  # 0.82; 0.68 cut
+
+
 def test_a_mug_body_is_revolved_and_its_handle_not_copied_behind_it():
     """A mug seen with its handle in view: the handle leaves H at every test angle, the body at none. Left out
     as an appendage, the body passes the revolution test; with the half turn alone the handle was copied onto

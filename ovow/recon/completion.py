@@ -315,9 +315,11 @@ def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d:
     for k in range(nh - 2, -1, -1):  # downwards, one layer at a time
         cavity[:, k] |= cavity[:, k + 1] & ~blocked[:, k] & ~floor[k]
     surface = per_cell(observed & (np.abs(tsdf) * config.trunc_voxels <= 1.0)) > 0
-    hidden = per_cell(foreign) > config.vessel_hidden_fraction * count
+    by_neighbour = per_cell(foreign)
+    hidden = by_neighbour > config.vessel_hidden_fraction * count
     outer_r, wall_r = _seen_radii(surface_pts, axis, up, eye, h.min(), nh, grid.voxel)
-    vessel = _vessel_interior(free & enclosed, surface, hidden, floor, grid.voxel, config, outer_r, wall_r)
+    vessel = _vessel_interior(free & enclosed, surface, hidden, floor, grid.voxel, config, outer_r, wall_r,
+                              (by_neighbour > 0).any(axis=0))
     inside = vessel[ri, hi]
     known = np.isfinite(outer_r)[hi]
     if np.isfinite(wall_r):
@@ -367,7 +369,7 @@ def _seen_radii(points: np.ndarray, axis: np.ndarray, up: np.ndarray, eye: np.nd
 
 
 def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarray, floor: np.ndarray,
-                     voxel: float, config, outer_r: np.ndarray, wall_r: float) -> np.ndarray:
+                     voxel: float, config, outer_r: np.ndarray, wall_r: float, behind: np.ndarray) -> np.ndarray:
     """(R, H) bool profile cells of a thin-walled vessel's hidden interior (cup, vase, pipe).
 
     Free space seen through an opening (``opening``) is grown down and outwards through the
@@ -380,7 +382,8 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
 
     ``outer_r`` (H,) and ``wall_r`` (see :func:`_seen_radii`), where not NaN, replace the profile's cell
     counts: a cell is passable when its inner edge lies a wall inside the seen outside (below the lowest
-    seen outside, the lowest one's).
+    seen outside, the lowest one's, when ``behind`` (H,) bool, the rows where another object hides a voxel,
+    holds a row below it).
     """
     nr = surface.shape[0]
     r = np.arange(nr)[:, None]
@@ -397,8 +400,12 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
         return np.zeros_like(opening)
     inward = r + wall < outer[None, :]
     if measured:
-        # below the lowest seen outside (a neighbour in front hides it) the wall goes on straight down
-        outer_r = _filled_down(outer_r)
+        # when a neighbour in front hides the outside below the lowest seen one, the wall goes on straight down;
+        # not when the object hides it itself (a bowl's underside curves in below its seen belly: filled down,
+        # the interior cut through it, and the bowl's remains dropped 1.2 cm onto the table)
+        rows = np.flatnonzero(np.isfinite(outer_r))
+        if len(rows) and behind[:rows.min()].any():
+            outer_r = _filled_down(outer_r)
         seen = np.isfinite(outer_r)
         inward[:, seen] = r * voxel < (outer_r[seen] - wall_r)[None, :]
     open_ = inward & ~floor[None, :]
