@@ -73,6 +73,10 @@ _AXIS_FINE_VOXELS = 3
 _AXIS_FINE_GAIN = 0.05
 #: candidate axes scored at once (memory: batch x probe points x 3 floats)
 _AXIS_BATCH = 64
+#: profile cells a vessel's grown interior reaches out towards its wall past where the flood stopped (at the far
+#: wall's seen inside, a cell or two short of the wall). A sloped wall (a bowl's) is wider across a row than the
+#: wall measured, so this cuts into it: one cell gave a bowl back 0.06 IoU and cost tubes and a mug as much
+_WALL_REACH_CELLS = 2
 
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
@@ -134,7 +138,7 @@ def mirrored_tsdf(grid, tsdf: np.ndarray, observed: np.ndarray, index: np.ndarra
                   ) -> tuple[np.ndarray, np.ndarray]:
     """The fused TSDF at the half-turn images of voxels ``index`` (K,) about ``axis``, and whether it was observed there
     (K,) bool: a hidden face of a symmetric object is where its seen twin is, to the TSDF's precision."""
-    flat, inside = grid.lookup(_rotate(grid.centers(index), axis, up, np.pi))
+    flat, inside = _half_turn_image(grid, index, axis, up)
     seen = inside & observed[flat]
     return np.where(seen, tsdf[flat], 1.0), seen
 
@@ -177,7 +181,7 @@ def _half_turn_axis(grid, tolerant, probe_s, probe_h, up, slack: float) -> np.nd
 
     Violations are counted to the voxel, so a box's axis is only known to a few millimetres by them; the
     least kept volume decided among the ties before and drew the axis to the camera's side, each hidden face
-    a voxel or so inside (a tray's far wall 3 mm thick, IoU 0.75 -> 0.79); the seen footprint (a box's top, a
+    a voxel or so inside (a tray's far wall 3 mm too thick, IoU 0.75 -> 0.79); the seen footprint (a box's top, a
     tray's rim) is centred on the axis where its extent is seen, and no nearer than it otherwise.
     """
 
@@ -272,10 +276,15 @@ def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye:
     return start + shift[0] * a + shift[1] * b
 
 
+def _half_turn_image(grid, index: np.ndarray, axis: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index of the voxel holding the half-turn image of each voxel ``index`` (K,), and whether it is in the grid."""
+    return grid.lookup(_rotate(grid.centers(index), axis, up, np.pi))
+
+
 def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> np.ndarray:
     """(N,) bool: voxels of ``H`` whose half-turn image is in ``H``."""
     h_idx = np.flatnonzero(occ)
-    flat, inside = grid.lookup(_rotate(grid.centers(h_idx), axis, up, np.pi))
+    flat, inside = _half_turn_image(grid, h_idx, axis, up)
     kept = np.zeros_like(occ)
     kept[h_idx[inside & occ[flat]]] = True
     return kept
@@ -425,7 +434,7 @@ def _vessel_interior(opening: np.ndarray, surface: np.ndarray, foreign: np.ndarr
         grown |= step
     # the seen inside of the far wall is surface, and the growth stops a cell or two short of it: each grown
     # row reaches out to the wall, sideways only (no leak down past a seen floor)
-    for _ in range(2):
+    for _ in range(_WALL_REACH_CELLS):
         step = np.zeros_like(grown)
         step[1:] = grown[:-1]
         grown |= step & open_

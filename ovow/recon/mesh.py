@@ -674,13 +674,13 @@ def _surface(grid: _Grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarra
     # where the surface was seen and agrees with the occupancy to within two voxels
     sdf = _occupancy_sdf(occ3)
     t_vox = tsdf.reshape(grid.shape) * config.trunc_voxels
-    use = observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0) & (np.abs(t_vox - sdf) <= 2.0)
-    field = np.where(use, t_vox, sdf)
+    observed3, close = observed.reshape(grid.shape), np.abs(sdf) <= 2.0
+    field = np.where(observed3 & close & (np.abs(t_vox - sdf) <= 2.0), t_vox, sdf)
     if mirror is not None:
-        near = np.flatnonzero((~observed.reshape(grid.shape) & (np.abs(sdf) <= 2.0)).ravel())
-        twin, seen = mirrored_tsdf(grid, tsdf, observed, near, *mirror)
+        near = np.flatnonzero((~observed3 & close).ravel())
+        twin, twin_seen = mirrored_tsdf(grid, tsdf, observed, near, *mirror)
         twin = twin * config.trunc_voxels
-        ok = seen & (np.abs(twin - sdf.ravel()[near]) <= 2.0)
+        ok = twin_seen & (np.abs(twin - sdf.ravel()[near]) <= 2.0)
         field.reshape(-1)[near[ok]] = twin[ok]  # a view: field is a fresh contiguous array
     field = np.pad(field, 1, constant_values=10.0)  # closed surface: the border is outside
     try:
