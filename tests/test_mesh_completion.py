@@ -187,6 +187,45 @@ def test_box_is_not_taken_for_a_surface_of_revolution():
     assert iou > 0.96 and iou_slack > iou - 0.005, (iou, iou_slack)
 
 
+def _dumbbell(radius=0.035, length=0.16, bar=0.008) -> Mesh:
+    """Two 2 cm discs joined by a bar along x, lying on the discs' rims (the suite's dumbbell), centred over x = y = 0."""
+    import manifold3d
+
+    def along_x(r, h, x):
+        return manifold3d.Manifold.cylinder(h, r, -1.0, 64, True).rotate([0.0, 90.0, 0.0]).translate([x, 0, radius])
+
+    return _solid(along_x(radius, 0.02, -length / 2) + along_x(radius, 0.02, length / 2) + along_x(bar, length, 0.0))
+
+
+@pytest.mark.parametrize("azimuth, hide", [(20.0, False), (90.0, True)], ids=["towards-the-camera", "behind-a-box"])
+def test_a_dumbbells_bar_is_not_filled_down_to_the_table(azimuth, hide):
+    """A dumbbell fails the revolution test about the vertical, and the half turn leaves the space under its bar
+    solid wherever one view cannot see it: behind the near disc when the bar points towards the camera, behind a
+    box standing in front of its middle (suite 4d seeds 10 and 1, captured: 0.59 / 0.52). About the bar, lying
+    half way up its top, it is a surface of revolution: rings seen free above the bar are empty below it too."""
+    dumbbell = _dumbbell()
+    meshes = [dumbbell]
+    if hide:
+        box = _box([0.08, 0.04, 0.06])
+        meshes.append(Mesh(box.vertices + [0.0, 0.07, 0.0], box.faces))
+    camera = _camera(target=(0.0, 0.0, 0.035), azimuth=azimuth)
+    seq, masks = _view(meshes, camera)
+    mesh, pose, iou, _, _, iou_plain = _with_and_without(seq, camera, masks(0), dumbbell, lying_revolution=False)
+    assert iou > 0.6 and iou > iou_plain + 0.1, (iou, iou_plain)
+    assert mesh.volume == pytest.approx(dumbbell.volume, rel=0.25), (mesh.volume, dumbbell.volume)
+
+
+def test_a_box_lying_is_not_taken_for_a_surface_of_revolution_either():
+    """A long low box fails the lying test too (its faces turned about a horizontal axis leave H): the mesh is the
+    one without it."""
+    box = _box([0.16, 0.05, 0.05])
+    camera = _camera(target=(0.0, 0.0, 0.025), azimuth=20.0)
+    seq, masks = _view([box], camera)
+    mesh, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
+    plain, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), config=MeshConfig(lying_revolution=False))
+    assert np.array_equal(mesh.faces, plain.faces) and np.allclose(mesh.vertices, plain.vertices)
+
+
 def test_what_rests_on_top_is_not_filled_into_the_support():
     """A box standing on a book hides space above the book: that space is not the book's."""
     book = _box([0.22, 0.16, 0.03])

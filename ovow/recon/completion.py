@@ -71,6 +71,10 @@ _AXIS_FINE_VOXELS = 3
 #: candidates find the least kept volume at a rugged sub-voxel optimum as often as not (seed 9's refused tube:
 #: 6.4 % against 6.6 %, and a thinner wall, IoU 0.22 against 0.47; seed 11's bracket 0.54 against 0.58)
 _AXIS_FINE_GAIN = 0.05
+#: directions across the support searched first for the axis of a body of revolution lying on its side (5 deg
+#: apart, then refined), and the turns (degrees) that score them
+_LYING_DIRECTIONS = 36
+_LYING_SEARCH_ANGLES = (90.0, 180.0, 270.0)
 #: candidate axes scored at once (memory: batch x probe points x 3 floats)
 _AXIS_BATCH = 64
 #: profile cells a vessel's grown interior reaches out towards its wall past where the flood stopped (at the far
@@ -127,6 +131,12 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
                                          config, surface_pts, eye)
             keep &= revolved
             mirror = None
+        elif config.lying_revolution:
+            # turned surface hidden by another object is no evidence against the axis (a box in front of a bar)
+            not_free = tolerant if unknown is None else tolerant | unknown
+            lying = _lying_axis(grid, not_free, probe_s, up, support_d, config)
+            if lying is not None:
+                keep &= _lying_kept(grid, not_free, *lying, up, support_d, config)
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
     band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
@@ -276,6 +286,67 @@ def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye:
     return start + shift[0] * a + shift[1] * b
 
 
+def _lying_axis(grid, tolerant: np.ndarray, probe: np.ndarray, up: np.ndarray, support_d: float, config
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """A horizontal axis (a point (3,), a unit direction (3,)) about which the seen surface ``probe`` (P, 3) is a
+    surface of revolution lying on the support (a dumbbell, a can or a bottle on its side); None when none is.
+
+    Lying on its widest rings, such a body has its axis half way up its top, so only the direction across the
+    support and the offset across that direction are searched: coarse, then finer around the best, by the share
+    of the probe's quarter and half turns that leave ``H``. The best must then pass the test a standing body of
+    revolution passes (:func:`_revolution_violation`).
+    """
+    a, b = horizontal_basis(up)
+    top = float(np.max(probe @ up)) + support_d  # the seen top, above the support
+    if top < 4 * grid.voxel:
+        return None
+    centre = probe.mean(axis=0)
+    centre += (0.5 * top - support_d - centre @ up) * up  # half way up (up . x + d = top / 2)
+
+    def violations(theta: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """Share of turned probe points outside ``tolerant`` (C,) for directions ``theta`` (C,) rad, offsets (C,) m."""
+        w = np.cos(theta)[:, None] * a + np.sin(theta)[:, None] * b
+        points = centre + offset[:, None] * np.cross(up, w)
+        out = np.zeros(len(theta))
+        for k in range(0, len(theta), _AXIS_BATCH):
+            wk, pk = w[k:k + _AXIS_BATCH, None], points[k:k + _AXIS_BATCH, None]
+            rel = probe[None] - pk
+            along = np.sum(rel * wk, axis=2, keepdims=True) * wk
+            ortho = rel - along
+            across = np.cross(wk, ortho)
+            for angle in np.radians(_LYING_SEARCH_ANGLES):
+                flat, inside = grid.lookup((pk + along + np.cos(angle) * ortho + np.sin(angle) * across).reshape(-1, 3))
+                out[k:k + len(wk)] += 1.0 - (inside & tolerant[flat]).reshape(len(wk), -1).mean(axis=1)
+        return out / len(_LYING_SEARCH_ANGLES)
+
+    # the axis lies within a radius (half the top) of the seen surface across it; a thin bar turned about an
+    # axis a few millimetres off leaves H, so the first offsets are two voxels apart
+    theta, offset = 0.0, 0.0
+    reach = int(np.ceil(0.25 * top / grid.voxel))
+    for d_theta, n_theta, d_off, n_off in ((np.pi / _LYING_DIRECTIONS, _LYING_DIRECTIONS // 2, 2 * grid.voxel, reach),
+                                           (np.radians(1.25), 2, grid.voxel, 2), (np.radians(0.5), 1, grid.voxel / 2, 1)):
+        tt, oo = np.meshgrid(theta + d_theta * np.arange(-n_theta, n_theta + 1), offset + d_off * np.arange(-n_off, n_off + 1))
+        score = violations(tt.ravel(), oo.ravel())
+        theta, offset = tt.ravel()[np.argmin(score)], oo.ravel()[np.argmin(score)]
+    w = np.cos(theta) * a + np.sin(theta) * b
+    point = centre + offset * np.cross(up, w)
+    violation, appendage, left_out = _revolution_violation(grid, tolerant, probe, point, w, config)
+    log.debug("lying revolution test: %.1f %% of the rotated surface leaves H about an axis at %.0f deg "
+              "(appendage %.1f %%, %s)", 100 * violation, np.degrees(theta) % 180.0, 100 * appendage,
+              "left out" if left_out else "counted")
+    return (point, w) if violation <= config.revolution_max_violation else None
+
+
+def _lying_kept(grid, not_free: np.ndarray, point: np.ndarray, direction: np.ndarray, up: np.ndarray,
+                support_d: float, config) -> np.ndarray:
+    """(N,) bool: voxels whose ring about the lying axis was not seen free (below the support is not free: the
+    widest rings touch it)."""
+    _, _, ri, hi, per_cell = _rings(grid, point, direction)
+    x, y, z = (grid.origin[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
+    below = (x[:, None, None] * up[0] + y[None, :, None] * up[1] + z[None, None, :] * up[2]).ravel() + support_d < 0.0
+    return ~_free_rings(per_cell, not_free | below, config)[ri, hi]
+
+
 def _half_turn_image(grid, index: np.ndarray, axis: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat index of the voxel holding the half-turn image of each voxel ``index`` (K,), and whether it is in the grid."""
     return grid.lookup(_rotate(grid.centers(index), axis, up, np.pi))
@@ -290,15 +361,13 @@ def _half_turn_kept(grid, occ: np.ndarray, axis: np.ndarray, up: np.ndarray) -> 
     return kept
 
 
-def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d: float, config,
-              surface_pts: np.ndarray, eye: np.ndarray | None):
-    """(N,) bool voxels whose ring about the axis is in ``H``, less the continued cavities; and (N,) bool
-    the voxels of a vessel's interior (see :func:`_vessel_interior`). ``not_free`` (N,) bool: the voxels
-    not seen free (the tolerant ``H``, and those another object hides)."""
-    # height along the axis and distance from it, per voxel, from the grid's three 1-D coordinates
+def _rings(grid, axis: np.ndarray, direction: np.ndarray):
+    """Each voxel's height along the line through ``axis`` along ``direction`` and distance from it (N,), its
+    profile cell (radius and height indices, (N,) each, a voxel a cell), and ``per_cell(weights)``: (R, H) sums
+    of per-voxel weights (None: counts) over the rings. From the grid's three 1-D coordinates, not its centres."""
     x, y, z = (grid.origin[k] - axis[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
     x, y, z = x[:, None, None], y[None, :, None], z[None, None, :]
-    h = (x * up[0] + y * up[1] + z * up[2]).ravel()
+    h = (x * direction[0] + y * direction[1] + z * direction[2]).ravel()
     rho = np.sqrt(np.maximum((x * x + y * y + z * z).ravel() - h * h, 0.0))
     ri = (rho / grid.voxel).astype(np.int64)
     hi = np.rint((h - h.min()) / grid.voxel).astype(np.int64)
@@ -308,10 +377,26 @@ def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d:
     def per_cell(weights) -> np.ndarray:
         return np.bincount(cell, weights=weights, minlength=nr * nh).reshape(nr, nh)
 
+    return h, rho, ri, hi, per_cell
+
+
+def _free_rings(per_cell, not_free: np.ndarray, config) -> np.ndarray:
+    """(R, H) bool: rings seen free over more than ``revolution_free_fraction`` of their voxels (not one stray
+    voxel; not those another object hides: inside a tube standing on a can, the can's unseen top would start a
+    cavity down through the can)."""
     count = per_cell(None)
-    # a ring is free when enough of it was seen free (not even hidden by another object: inside a tube standing
-    # on a can, the can's unseen top would start a cavity down through the can): not one stray voxel
-    free = count - per_cell(not_free) > np.maximum(config.revolution_free_fraction * count, 0.5)
+    return count - per_cell(not_free) > np.maximum(config.revolution_free_fraction * count, 0.5)
+
+
+def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d: float, config,
+              surface_pts: np.ndarray, eye: np.ndarray | None):
+    """(N,) bool voxels whose ring about the axis is in ``H``, less the continued cavities; and (N,) bool
+    the voxels of a vessel's interior (see :func:`_vessel_interior`). ``not_free`` (N,) bool: the voxels
+    not seen free (the tolerant ``H``, and those another object hides)."""
+    h, rho, ri, hi, per_cell = _rings(grid, axis, up)
+    count = per_cell(None)
+    nh = count.shape[1]
+    free = _free_rings(per_cell, not_free, config)
     wall = per_cell(observed & (tsdf <= 0.0)) > 0  # seen surface, or just behind it
     blocked = wall | (per_cell(foreign) > 0)
     height = h.min() + np.arange(nh) * grid.voxel + (axis @ up + support_d)  # above the support

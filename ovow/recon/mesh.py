@@ -101,6 +101,10 @@ class MeshConfig:
     #: odd multiples of 45 deg only and stay in the count; oblong boxes, boards and brackets leave out 11 % or
     #: more and still fail the test without it (12-40 %)
     revolution_max_appendage: float = 0.15
+    #: an object that fails the revolution test about the vertical is tested about a horizontal axis half way up
+    #: it (a dumbbell, a can on its side): lying on its widest rings, its rings about that axis are kept or
+    #: emptied as a standing body's are (the space under a dumbbell's bar, hidden by a disc, is not filled)
+    lying_revolution: bool = True
     #: a ring about the axis is emptied when more than this fraction of it was seen free (not one stray voxel)
     revolution_free_fraction: float = 0.1
     #: hidden space straight below the seen surface (down to the support) is the object's, also where it
