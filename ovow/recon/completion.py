@@ -136,7 +136,7 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             not_free = tolerant if unknown is None else tolerant | unknown
             lying = _lying_axis(grid, not_free, probe_s, up, support_d, config)
             if lying is not None:
-                keep &= _lying_kept(grid, not_free, *lying, up, support_d, config)
+                keep &= _lying_kept(grid, not_free, *lying, up, support_d, config, surface_pts, eye)
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
     band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
@@ -338,13 +338,21 @@ def _lying_axis(grid, tolerant: np.ndarray, probe: np.ndarray, up: np.ndarray, s
 
 
 def _lying_kept(grid, not_free: np.ndarray, point: np.ndarray, direction: np.ndarray, up: np.ndarray,
-                support_d: float, config) -> np.ndarray:
+                support_d: float, config, surface_pts: np.ndarray, eye: np.ndarray | None) -> np.ndarray:
     """(N,) bool: voxels whose ring about the lying axis was not seen free (below the support is not free: the
-    widest rings touch it)."""
-    _, _, ri, hi, per_cell = _rings(grid, point, direction)
+    widest rings touch it), and no farther from the axis than the seen outside of their slice (``surface_pts``
+    on the side of the anchor camera's centre ``eye``, :func:`_seen_radii`)."""
+    h, rho, ri, hi, per_cell = _rings(grid, point, direction)
     x, y, z = (grid.origin[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
     below = (x[:, None, None] * up[0] + y[None, :, None] * up[1] + z[None, None, :] * up[2]).ravel() + support_d < 0.0
-    return ~_free_rings(per_cell, not_free | below, config)[ri, hi]
+    kept = ~_free_rings(per_cell, not_free | below, config)[ri, hi]
+    if eye is not None:
+        # ... and the solid ends at the seen outside, as a standing one's (a revolved far side keeps ring cells up
+        # to the carving margin: captured dumbbells 0.715 -> 0.735, 0.786 -> 0.797)
+        outer_r, _ = _seen_radii(surface_pts, point, direction, eye, h.min(), per_cell(None).shape[1], grid.voxel)
+        known = np.isfinite(outer_r)[hi]
+        kept[known] &= rho[known] <= outer_r[hi[known]]
+    return kept
 
 
 def _half_turn_image(grid, index: np.ndarray, axis: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
