@@ -37,6 +37,13 @@ objects resting on a support remove them, each only where the seen surface agree
    ``vessel_hidden_fraction`` of their voxels stop the growth (the "opening" may be the free space
    above a solid whose top another object hides).
 
+4. **Lying revolution** (when the standing test fails). A dumbbell, or a can or bottle on its side, is a
+   surface of revolution about a horizontal axis; lying on its widest rings, the axis is half way up its
+   seen top, so only its direction and its offset across it are searched (:func:`_lying_axis`). When the
+   turned surface stays in ``H`` as a standing body's must, rings about that axis seen free are emptied
+   and the solid ends at the seen outside of each slice: the space under a dumbbell's bar, which its near
+   disc or a box in front hides, is not kept (:func:`_lying_kept`).
+
 All keep the band just behind the observed surface (``band_voxels``), so asymmetric parts that
 were seen (a mug handle) survive; inside a vessel the band is not kept (the band of the rim's inner
 face would close a narrow neck).

@@ -25,7 +25,9 @@ weights we build the solid from the depth itself, on one voxel grid in the objec
    a support are, as a rule, symmetric under a half turn about a vertical axis, so the hidden
    side is the rotated seen side: ``H ∩ rot180(H)`` (``H`` = not carved). Where the observed
    surface also fits a surface of revolution about that axis, whole rings are kept or emptied,
-   and a cavity seen through an opening is continued down behind the near wall. The band just
+   and a cavity seen through an opening is continued down behind the near wall; otherwise, where it
+   fits one about a horizontal axis (a body of revolution lying on its side: a dumbbell), its rings
+   about that axis are. The band just
    behind the observed surface is always kept, so asymmetric parts that were seen survive.
 4. **Surface.** The occupancy's signed distance, replaced by the fused TSDF where the surface
    was observed, goes through marching cubes (VTK flying edges); then the largest component,
