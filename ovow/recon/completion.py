@@ -94,7 +94,8 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
              surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config,
              eye: np.ndarray | None = None, unknown: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Completed occupancy (N,) bool over the grid (see module docstring), and the half-turn axis point (3,)
-    when the half turn alone completed it (None for a surface of revolution: its seen radii bound it already).
+    when the half turn completed it, alone or with a lying revolution (None for a standing surface of revolution: its
+    seen radii bound it already).
 
     Parameters
     ----------
