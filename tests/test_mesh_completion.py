@@ -347,10 +347,8 @@ def test_a_mug_body_is_revolved_and_its_handle_not_copied_behind_it():
     mug = Mesh(transform(np.asarray(shape.vertices), pose), np.asarray(shape.faces))
     camera = _camera(target=(0.0, 0.0, 0.05), distance=0.5)
     seq, masks = _view([mug], camera)
-    # with the handle counted this body leaves H 12 % of the time: the control also takes the test's older bound
     mesh, mesh_pose, iou, plain, plain_pose, iou_plain = _with_and_without(seq, camera, masks(0), mug,
-                                                                           revolution_max_appendage=0.0,
-                                                                           revolution_max_violation=0.1)
+                                                                           revolution_max_appendage=0.0)
     # what sticks out of the body (radius 4 cm) on the side away from the handle: a copy of the handle (measured
     # 2.6 mm, the smoothing of the rim, against 14 mm)
     def fin(m, p):

@@ -94,10 +94,9 @@ class MeshConfig:
     band_voxels: float = 2.0
     #: complete surfaces of revolution ring by ring, and continue their seen cavities down
     revolution_completion: bool = True
-    #: revolution is used when the rotated observed surface leaves H at most this often (measured on the suite 4d
-    #: objects captured with GT masks: revolved shapes 0-3.3 %, a can half hidden behind a vase 10.4 % (0.837 ->
-    #: 0.920 revolved, under the 0.1 this was); boxes, books, trays, brackets, a hidden cone 25.7-97 %)
-    revolution_max_violation: float = 0.15
+    #: revolution is used when the rotated observed surface leaves H at most this often (measured:
+    #: revolved shapes 0-3 %; boxes, books, trays, brackets, dumbbells 27-88 %)
+    revolution_max_violation: float = 0.1
     #: ... leaving out surface that leaves H at most test angles, a quarter turn among them (a mug's handle: 8-9 %
     #: of the seen surface), when it is at most this share of it: the body of a mug with its handle in view is a
     #: surface of revolution (12 % violation with the handle, 5-6 % without). A square box's corners fail at the
