@@ -127,6 +127,9 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
+        # space another object hides is not seen free: it does not empty a ring, nor count against a lying axis
+        # (a box in front of a dumbbell's bar)
+        not_free = tolerant if unknown is None else tolerant | unknown
         violation, appendage, left_out = _revolution_violation(grid, tolerant, probe_s, axis, up, config)
         log.debug("revolution test: %.1f %% of the rotated surface leaves H (appendage %.1f %% of it, %s)",
                   100 * violation, 100 * appendage, "left out" if left_out else "counted")
@@ -134,14 +137,11 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
                 keep = _half_turn_kept(grid, occ, axis, up)
-            not_free = tolerant if unknown is None else tolerant | unknown
             revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
                                          config, surface_pts, eye)
             keep &= revolved
             mirror = None
         elif config.lying_revolution:
-            # turned surface hidden by another object is no evidence against the axis (a box in front of a bar)
-            not_free = tolerant if unknown is None else tolerant | unknown
             lying = _lying_axis(grid, not_free, probe_s, up, support_d, config)
             if lying is not None:
                 keep &= _lying_kept(grid, not_free, *lying, up, support_d, config, surface_pts, eye)
@@ -353,11 +353,12 @@ def _lying_kept(grid, not_free: np.ndarray, point: np.ndarray, direction: np.nda
     h, rho, ri, hi, per_cell = _rings(grid, point, direction)
     x, y, z = (grid.origin[k] + grid.voxel * np.arange(grid.shape[k], dtype=np.float32) for k in range(3))
     below = (x[:, None, None] * up[0] + y[None, :, None] * up[1] + z[None, None, :] * up[2]).ravel() + support_d < 0.0
-    kept = ~_free_rings(per_cell, not_free | below, config)[ri, hi]
+    count = per_cell(None)
+    kept = ~_free_rings(count, per_cell(not_free | below), config)[ri, hi]
     if eye is not None:
         # ... and the solid ends at the seen outside, as a standing one's (a revolved far side keeps ring cells up
         # to the carving margin: captured dumbbells 0.715 -> 0.735, 0.786 -> 0.797)
-        outer_r, _ = _seen_radii(surface_pts, point, direction, eye, h.min(), per_cell(None).shape[1], grid.voxel)
+        outer_r, _ = _seen_radii(surface_pts, point, direction, eye, h.min(), count.shape[1], grid.voxel)
         known = np.isfinite(outer_r)[hi]
         kept[known] &= rho[known] <= outer_r[hi[known]]
     return kept
@@ -396,12 +397,11 @@ def _rings(grid, axis: np.ndarray, direction: np.ndarray):
     return h, rho, ri, hi, per_cell
 
 
-def _free_rings(per_cell, not_free: np.ndarray, config) -> np.ndarray:
-    """(R, H) bool: rings seen free over more than ``revolution_free_fraction`` of their voxels (not one stray
-    voxel; not those another object hides: inside a tube standing on a can, the can's unseen top would start a
-    cavity down through the can)."""
-    count = per_cell(None)
-    return count - per_cell(not_free) > np.maximum(config.revolution_free_fraction * count, 0.5)
+def _free_rings(count: np.ndarray, not_free: np.ndarray, config) -> np.ndarray:
+    """(R, H) bool: rings seen free over more than ``revolution_free_fraction`` of their voxels, from the rings'
+    voxel counts and counts of voxels not seen free (R, H) (not one stray voxel; not those another object hides:
+    inside a tube standing on a can, the can's unseen top would start a cavity down through the can)."""
+    return count - not_free > np.maximum(config.revolution_free_fraction * count, 0.5)
 
 
 def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d: float, config,
@@ -412,7 +412,7 @@ def _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d:
     h, rho, ri, hi, per_cell = _rings(grid, axis, up)
     count = per_cell(None)
     nh = count.shape[1]
-    free = _free_rings(per_cell, not_free, config)
+    free = _free_rings(count, per_cell(not_free), config)
     wall = per_cell(observed & (tsdf <= 0.0)) > 0  # seen surface, or just behind it
     blocked = wall | (per_cell(foreign) > 0)
     height = h.min() + np.arange(nh) * grid.voxel + (axis @ up + support_d)  # above the support
