@@ -9,12 +9,14 @@ from scipy.spatial.transform import Rotation
 
 from ovow import Instance, Mesh
 from ovow.physics.assemble import assemble
-from ovow.physics.contact import level_on_ground, level_rotation, resting_normals
+from ovow.physics.config import AssemblyConfig
+from ovow.physics.contact import level_on_ground, level_rotation, resting_faces, resting_normals
 from ovow.physics.verify import verify
 from ovow.scene import make_pose
 from ovow.synth.toy import toy_scene
 
 HULL = {"collision": "hull", "cache_dir": False}
+HOLD = AssemblyConfig().level_hold_deg
 
 
 def _tilted_box(label, deg, x=0.0, motion="rigid", n_frames=4, size=(0.06, 0.04, 0.16)):
@@ -72,3 +74,38 @@ def test_a_slightly_tilted_tall_box_stands_after_assembly():
     after = verify(assemble(scene, ground="scene"), **HULL)
     assert not before.stable  # left on one edge, it falls onto its face
     assert after.stable and after.valid, after.table()
+
+
+def _dumbbell(sections: int = 96) -> Mesh:
+    """Two discs (radius 3.5 cm) on a bar along x, centre of mass at the origin."""
+    parts = [trimesh.creation.cylinder(radius=0.035, height=0.02, sections=sections,
+                                       transform=make_pose(R=Rotation.from_euler("y", 90, degrees=True).as_matrix(),
+                                                           t=[x, 0.0, 0.0])) for x in (-0.05, 0.05)]
+    parts.append(trimesh.creation.cylinder(radius=0.01, height=0.1, sections=sections,
+                                           transform=make_pose(R=Rotation.from_euler("y", 90, degrees=True).as_matrix())))
+    m = trimesh.util.concatenate(parts)
+    return Mesh(m.vertices, m.faces)
+
+
+def test_the_strips_between_a_dumbbells_rims_are_no_faces_to_rest_on():
+    # lying, a dumbbell rests on its two rims; the hull's strips between them hold its centre of mass by
+    # 1.1 mm at 35 mm (1.9 deg), a knife edge a simulator's collision hulls do not have: only its ends count
+    normals, firm = resting_faces(_dumbbell(), np.zeros(3), 0.005, HOLD)
+    assert len(normals) == 2 + 96
+    np.testing.assert_allclose(np.sort(normals[firm][:, 0]), [-1.0, 1.0], atol=1e-9)
+    # a box's faces all hold
+    box = trimesh.creation.box((0.06, 0.04, 0.16))
+    assert resting_faces(Mesh(box.vertices, box.faces), np.zeros(3), 0.005, HOLD)[1].all()
+
+
+def test_a_dumbbell_lying_on_one_rim_is_not_turned_onto_a_strip():
+    # left as it is, contact projection puts its lower rim on the ground and the foot (ovow.physics.foot) under it
+    mesh = _dumbbell()
+    R = Rotation.from_euler("y", 4.0, degrees=True).as_matrix()  # one disc 7 mm lower than the other
+    pose = make_pose(R=R, t=[0.0, 0.0, -(np.asarray(mesh.vertices) @ R.T)[:, 2].min()])
+    scene = _scene(Instance("dumbbell_0", "rigid", mesh, pose[None].repeat(4, 0)))
+    _, turned = level_on_ground(scene, 15.0, 0.02, 0.005)
+    assert turned  # without the hold margin it is laid on the strip under it, which CoACD's hulls do not have
+    out, turned = level_on_ground(scene, 15.0, 0.02, 0.005, hold_tilt_deg=HOLD)
+    assert not turned
+    np.testing.assert_allclose(out.instances[0].poses, scene.instances[0].poses)

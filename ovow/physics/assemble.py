@@ -15,7 +15,8 @@
 Extensions to the paper, each a documented :class:`AssemblyConfig` field: static objects
 settle without the delta_max cap (``cap_static``), a mover that never touches anything is
 offset whole (``offset_movers``), an object tilted a little on the ground is first laid
-flat on its nearest resting face (``level_tilt_deg``, see
+flat on its nearest resting face, one that holds its centre of mass through a small tilt
+(``level_tilt_deg``, ``level_hold_deg``, see
 :func:`ovow.physics.contact.level_on_ground`), an object on the ground whose contact does not
 hold its centre of mass gets a flat foot under it (``foot_max``, see :mod:`ovow.physics.foot`),
 a drop stops on the first surface below, floor
@@ -79,7 +80,8 @@ def assemble(scene: Scene, *, cloud: np.ndarray | None = None, config: AssemblyC
     ground_info["align"] = T.tolist()
     aligned = apply_alignment(scene, T)
     aligned, levelled = level_on_ground(
-        aligned, config.level_tilt_deg, config.tau_contact * diagonal, config.level_min_face, config.level_min_tilt_deg
+        aligned, config.level_tilt_deg, config.tau_contact * diagonal, config.level_min_face, config.level_min_tilt_deg,
+        config.level_hold_deg,
     )
 
     dz, records, on_ground = _settle(aligned, clouds, diagonal, config)

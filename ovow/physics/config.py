@@ -69,6 +69,13 @@ class AssemblyConfig:
     level_min_face: float = 0.005
     """Only hull faces of at least this fraction of the hull's area count as faces to lay an object
     on: the facets of a tessellated sphere do not (it rolls over them)."""
+    level_hold_deg: float = 3.0
+    """... unless that face holds the centre of mass's projection through a tilt of less than this (its
+    height over the face times the tangent, inside the face): such a knife edge is left to the foot
+    (``foot_max``). The strip of hull between a dumbbell's two rims holds it through 1.4 deg (0.9 mm at
+    35 mm), and the dumbbell laid on it rolled 14 deg off in MuJoCo, whose CoACD hulls have no such strip
+    (suite 4d seed 6); a cereal box completed from one view holds through 4.3 deg (real tabletop scene2),
+    a 4 x 4 x 30 cm column through 7.6, a 6 x 4 x 16 cm box on its end through 14."""
     foot_max: float = 0.5
     """An object on the ground whose centre of mass is outside its contact with it (a hidden bottom
     filled down to the wrong plane, resting on a stray lump) gets a flat foot filling the space under
@@ -89,7 +96,8 @@ class AssemblyConfig:
             if not 0.0 < getattr(self, name) <= 1.0:
                 problems.append(f"{name} must be in (0, 1], got {getattr(self, name)}")
         for name in ("eps", "delta_max", "tau_contact", "plane_threshold", "smooth_lambda", "max_camera_roll_deg",
-                     "level_tilt_deg", "level_min_tilt_deg", "level_min_face", "foot_max", "foot_tilt_deg"):
+                     "level_tilt_deg", "level_min_tilt_deg", "level_min_face", "level_hold_deg", "foot_max",
+                     "foot_tilt_deg"):
             if not getattr(self, name) >= 0.0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("n_plane", "n_asm", "ransac_iterations", "ransac_points"):

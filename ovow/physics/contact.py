@@ -308,6 +308,15 @@ def resting_normals(mesh: Mesh, com: np.ndarray, min_face: float = 0.0) -> np.nd
     ``min_face`` of the hull's area are left out (the facets of a tessellated curve, which
     a curved object rolls over rather than stands on).
     """
+    return resting_faces(mesh, com, min_face)[0]
+
+
+def resting_faces(mesh: Mesh, com: np.ndarray, min_face: float = 0.0, hold_tilt_deg: float = 0.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`resting_normals` (K, 3), and (K,) bool: whether each face holds the projection by at least the
+    centre's height over it times ``tan(hold_tilt_deg)``. One that holds it by less is a knife edge, such
+    as the strip of hull between a dumbbell's two rims, which the simulator's collision hulls (CoACD's, not
+    this hull) do not reproduce: the body rolls off it."""
     trimesh = require("trimesh", "resting orientations")
     hull = trimesh.convex.convex_hull(np.asarray(mesh.vertices, np.float64))
     tri = hull.triangles
@@ -323,22 +332,48 @@ def resting_normals(mesh: Mesh, com: np.ndarray, min_face: float = 0.0) -> np.nd
         area[faces] = hull.facets_area[k]
     keep = inside & (area >= min_face * hull.area)
     _, first = np.unique(group[keep], return_index=True)
-    return n[keep][first]
+    faces = np.flatnonzero(keep)[first]
+    firm = np.array([hold_tilt_deg <= 0 or _holds(hull, np.flatnonzero(group == group[f]), com, hold_tilt_deg)
+                     for f in faces], bool)
+    return n[faces], firm
 
 
-def level_rotation(R: np.ndarray, normals: np.ndarray, max_tilt_deg: float, min_tilt_deg: float = 0.0) -> np.ndarray:
+def _holds(hull, triangles: np.ndarray, com: np.ndarray, tilt_deg: float) -> bool:
+    """Whether the face made of hull ``triangles`` holds the projection of ``com`` at least its height over
+    the face times ``tan(tilt_deg)`` inside its polygon."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    normal = hull.face_normals[triangles[0]]
+    corners = hull.vertices[np.unique(hull.faces[triangles])]
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    flat = (corners - com) @ np.stack([u, v], axis=1)  # the centre of mass at the origin
+    try:
+        depth = -float(ConvexHull(flat).equations[:, 2].max())  # how far inside every edge the origin lies
+    except QhullError:  # a degenerate face holds nothing
+        return False
+    height = float((com - corners[0]) @ -normal)
+    return depth >= height * np.tan(np.radians(tilt_deg))
+
+
+def level_rotation(R: np.ndarray, normals: np.ndarray, max_tilt_deg: float, min_tilt_deg: float = 0.0,
+                   firm: np.ndarray | None = None) -> np.ndarray:
     """(3, 3) world rotation that lays the resting face nearest to the floor flat, or the identity.
 
     ``R`` (3, 3) is the object's orientation; ``normals`` (K, 3) its resting faces' normals
     (object frame, :func:`resting_normals`). The face whose normal is closest to straight
     down is turned flat when it is within ``max_tilt_deg`` of it (a small tracking or
     fitting error); farther than that the object is leaning on something, and is left alone,
-    and so it is when the face is within ``min_tilt_deg`` of flat already.
+    and so it is when the face is within ``min_tilt_deg`` of flat already, or not ``firm`` (K,) bool
+    (:func:`resting_faces`: a knife edge; the foot of :mod:`ovow.physics.foot` holds such an object where it is).
     """
     if not len(normals):
         return np.eye(3)
     world = normals @ R.T
     k = int(np.argmin(world[:, 2]))
+    if firm is not None and not firm[k]:
+        return np.eye(3)
     n = world[k]
     cos = float(np.clip(-n[2], -1.0, 1.0))
     if not min_tilt_deg < np.degrees(np.arccos(cos)) <= max_tilt_deg:
@@ -353,7 +388,8 @@ def level_rotation(R: np.ndarray, normals: np.ndarray, max_tilt_deg: float, min_
 
 
 def level_on_ground(
-    scene: Scene, max_tilt_deg: float, reach: float, min_face: float, min_tilt_deg: float = 0.0
+    scene: Scene, max_tilt_deg: float, reach: float, min_face: float, min_tilt_deg: float = 0.0,
+    hold_tilt_deg: float = 0.0,
 ) -> tuple[Scene, dict[str, float]]:
     """Rigid and static objects standing on the ground turned to lie flat on their nearest resting face.
 
@@ -363,8 +399,9 @@ def level_on_ground(
     object's lowest hull point is within ``reach`` (m) of the ground (the world is aligned:
     ground z = 0), it is turned about its centre of mass by the rotation of
     :func:`level_rotation` (tilts between ``min_tilt_deg`` and ``max_tilt_deg``) onto its
-    resting faces of at least ``min_face`` of its hull's area
-    (:func:`resting_normals`); the height is left to contact projection. Objects on other
+    resting faces of at least ``min_face`` of its hull's area, unless the face nearest is a knife
+    edge (it holds the centre of mass through a tilt of less than ``hold_tilt_deg``: :func:`resting_faces`);
+    the height is left to contact projection. Objects on other
     objects are left as they are (their support need not be level). Deformables are skipped.
 
     Returns the new scene and ``{label: largest correction (deg)}`` for the objects turned.
@@ -378,7 +415,7 @@ def level_on_ground(
             instances.append(inst)
             continue
         com = mass_properties(inst).com
-        normals = resting_normals(inst.mesh, com, min_face)
+        normals, firm = resting_faces(inst.mesh, com, min_face, hold_tilt_deg)
         vertices = np.asarray(inst.mesh.vertices, np.float64)
         poses = inst.poses.copy()
         frames = [0] if inst.motion == Motion.STATIC else range(len(poses))  # a static object has one pose
@@ -387,7 +424,7 @@ def level_on_ground(
             R, p = poses[t, :3, :3], poses[t, :3, 3]
             if float((vertices @ R[2]).min() + p[2]) > reach:  # the lowest point (a hull vertex) off the ground
                 continue
-            Q = level_rotation(R, normals, max_tilt_deg, min_tilt_deg)
+            Q = level_rotation(R, normals, max_tilt_deg, min_tilt_deg, firm)
             c = R @ com + p
             poses[t, :3, :3] = Q @ R
             poses[t, :3, 3] = Q @ (p - c) + c
