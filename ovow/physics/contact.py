@@ -341,20 +341,14 @@ def resting_faces(mesh: Mesh, com: np.ndarray, min_face: float = 0.0, hold_tilt_
 def _holds(hull, triangles: np.ndarray, com: np.ndarray, tilt_deg: float) -> bool:
     """Whether the face made of hull ``triangles`` holds the projection of ``com`` at least its height over
     the face times ``tan(tilt_deg)`` inside its polygon."""
-    from scipy.spatial import ConvexHull, QhullError
+    from ovow.physics.foot import _inside
+    from ovow.recon.geometry import horizontal_basis
 
     normal = hull.face_normals[triangles[0]]
     corners = hull.vertices[np.unique(hull.faces[triangles])]
-    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
-    flat = (corners - com) @ np.stack([u, v], axis=1)  # the centre of mass at the origin
-    try:
-        depth = -float(ConvexHull(flat).equations[:, 2].max())  # how far inside every edge the origin lies
-    except QhullError:  # a degenerate face holds nothing
-        return False
     height = float((com - corners[0]) @ -normal)
-    return depth >= height * np.tan(np.radians(tilt_deg))
+    flat = (corners - com) @ horizontal_basis(normal).T  # in the face's plane, the centre of mass at the origin
+    return _inside(flat, np.zeros(2), height * np.tan(np.radians(tilt_deg)))
 
 
 def level_rotation(R: np.ndarray, normals: np.ndarray, max_tilt_deg: float, min_tilt_deg: float = 0.0,
