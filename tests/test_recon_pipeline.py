@@ -333,3 +333,53 @@ def test_a_mover_found_deformable_on_its_one_view_mesh_is_judged_on_the_mesh_of_
     assert inst.motion == Motion.RIGID, record
     alone, _ = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(refuse_rigid=False), {})
     assert alone.motion == Motion.DEFORMABLE  # what the one-view mesh says on its own
+
+
+def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
+    """The one-view mesh of a mug seen with its handle edge-on has the loop filled, and a registration
+    spins it as the handle turns into profile (suite 4d seed 10); the mesh fused over all frames with the
+    first track's poses has the loop, and tracking again with it gives the poses the scene keeps."""
+    from ovow.recon.mesh import reconstruct_mesh
+    from ovow.recon.pipeline import _build_instance
+    from ovow.recon.segment import Track
+    from ovow.recon.track import TrackResult
+
+    T, anchor = 8, 0
+    box = trimesh.creation.box([0.08, 0.05, 0.06])
+    truth = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(6.0 * t), [0, 0, 1])[:3, :3],
+                                [0.01 * t, 0.0, 0.03]) for t in range(T)])
+    slab = trimesh.creation.box([1.6, 1.6, 0.02])
+    camera = Camera.static(K, T, SIZE, SIZE, world_to_camera=look_at([0.0, -0.45, 0.35], [0.0, 0.0, 0.03]))
+    frames = render_rgbd([Mesh(box.vertices, box.faces), Mesh(slab.vertices, slab.faces)],
+                         np.stack([truth, np.repeat(make_pose(t=[0, 0, -0.01])[None], T, 0)]), camera,
+                         colors=np.array([[200, 40, 40], [150, 140, 120]], np.uint8))
+    masks = np.array([f.mask == 1 for f in frames])
+    seq = ArraySequence(np.array([f.color for f in frames]), np.array([f.depth for f in frames]), K=K,
+                        masks=masks.astype(np.uint8))
+    fused = []
+
+    def mesh_fn(seq, camera, masks, anchor, *, poses_world=None, **kwargs):
+        mesh, pose = reconstruct_mesh(seq, camera, masks, anchor, poses_world=poses_world, **kwargs)
+        if poses_world is not None:
+            fused.append(mesh)
+        return mesh, pose
+
+    def track_fn(seq, camera, masks, mesh, anchor, pose_anchor, config=None):
+        poses = truth @ (invert_se3(truth[anchor]) @ pose_anchor)
+        if not any(mesh is m for m in fused):  # the one-view mesh: spun off by 30 deg from frame 4 on
+            spin = make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0), [0, 0, 1])[:3, :3])
+            poses[4:] = poses[4:] @ spin
+        return TrackResult(poses, np.ones(T), np.full(T, 0.001), [])
+
+    track = Track("red_box_0", masks, anchor_frame=anchor)
+    fns = {"mesh": mesh_fn, "track": track_fn}
+
+    def spun_deg(inst) -> float:
+        rel = [inst.poses[t] @ invert_se3(inst.poses[anchor]) @ truth[anchor] @ invert_se3(truth[t]) for t in range(T)]
+        return max(np.degrees(np.arccos(np.clip((np.trace(r[:3, :3]) - 1) / 2, -1, 1))) for r in rel)
+
+    inst, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(), {})
+    assert inst.motion == Motion.RIGID, record
+    assert spun_deg(inst) < 0.1
+    once, _ = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(retrack_rigid=False), {})
+    assert spun_deg(once) == pytest.approx(30.0, abs=0.1)  # the first track's poses, kept before

@@ -69,6 +69,11 @@ class ReconConfig:
     #: one-view mesh's unseen side came into view (suite 4d seed 9's dumbbell, 67 deg). A sponge pushed and
     #: squashed (1.8 deg, deformable seed 5) is seen from one side throughout: its verdict stands
     refuse_turned_deg: float = 20.0
+    #: track a rigid mover again with the mesh fused over all frames, and keep those poses: the one-view mesh of
+    #: a mug seen with its handle edge-on has the handle's loop filled, and as the handle turns into profile a
+    #: wrong spin fits that blob better than the true turn (suite 4d seed 10, no masks: 156 deg off; tracked
+    #: again, 0.85 deg). The first track's poses, good near the anchor, are enough to fuse a better mesh
+    retrack_rigid: bool = True
     assemble: bool = True  #: hand the scene to physics assembly (stage 4)
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
     cache: bool = True  #: look up / store results in the stage-output cache
@@ -316,6 +321,9 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
         poses = lock_static(result.poses, anchor)
     elif motion == Motion.RIGID and refused is not None:
         mesh, poses = refused
+        if config.retrack_rigid:
+            poses = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor],
+                          config=config.track).poses
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
