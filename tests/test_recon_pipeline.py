@@ -287,6 +287,21 @@ def test_motion_classes():
     assert ev.translation > 0.08 and ev.frames_used == T
 
 
+def _turning_box(extents, poses: np.ndarray):
+    """A red box at ``poses`` (T, 4, 4) on a slab, its true masks given; returns (sequence, camera, masks)."""
+    T = len(poses)
+    box = trimesh.creation.box(extents)
+    slab = trimesh.creation.box([1.6, 1.6, 0.02])
+    camera = Camera.static(K, T, SIZE, SIZE, world_to_camera=look_at([0.0, -0.45, 0.35], [0.0, 0.0, 0.03]))
+    frames = render_rgbd([Mesh(box.vertices, box.faces), Mesh(slab.vertices, slab.faces)],
+                         np.stack([poses, np.repeat(make_pose(t=[0, 0, -0.01])[None], T, 0)]), camera,
+                         colors=np.array([[200, 40, 40], [150, 140, 120]], np.uint8))
+    masks = np.array([f.mask == 1 for f in frames])
+    seq = ArraySequence(np.array([f.color for f in frames]), np.array([f.depth for f in frames]), K=K,
+                        masks=masks.astype(np.uint8))
+    return seq, camera, masks
+
+
 def test_a_mover_found_deformable_on_its_one_view_mesh_is_judged_on_the_mesh_of_all_views():
     """A turning rigid object's one-view mesh holds filled-in space on its unseen side (a dumbbell's, between
     its weights), which the camera sees through once it turns: that reads as a shape change. The mesh fused
@@ -299,17 +314,9 @@ def test_a_mover_found_deformable_on_its_one_view_mesh_is_judged_on_the_mesh_of_
     from ovow.recon.track import TrackResult
 
     T = 10
-    box = trimesh.creation.box([0.1, 0.04, 0.06])
     poses = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(15.0 * t), [0, 0, 1])[:3, :3],
                                 [0.0, 0.0, 0.03]) for t in range(T)])
-    slab = trimesh.creation.box([1.6, 1.6, 0.02])
-    camera = Camera.static(K, T, SIZE, SIZE, world_to_camera=look_at([0.0, -0.45, 0.35], [0.0, 0.0, 0.03]))
-    frames = render_rgbd([Mesh(box.vertices, box.faces), Mesh(slab.vertices, slab.faces)],
-                         np.stack([poses, np.repeat(make_pose(t=[0, 0, -0.01])[None], T, 0)]), camera,
-                         colors=np.array([[200, 40, 40], [150, 140, 120]], np.uint8))
-    masks = np.array([f.mask == 1 for f in frames])
-    seq = ArraySequence(np.array([f.color for f in frames]), np.array([f.depth for f in frames]), K=K,
-                        masks=masks.astype(np.uint8))
+    seq, camera, masks = _turning_box([0.1, 0.04, 0.06], poses)
 
     def mesh_fn(seq, camera, masks, anchor, *, poses_world=None, **kwargs):
         mesh, pose = reconstruct_mesh(seq, camera, masks, anchor, poses_world=poses_world, **kwargs)
@@ -345,17 +352,9 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     from ovow.recon.track import TrackResult
 
     T, anchor = 8, 0
-    box = trimesh.creation.box([0.08, 0.05, 0.06])
     truth = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(6.0 * t), [0, 0, 1])[:3, :3],
                                 [0.01 * t, 0.0, 0.03]) for t in range(T)])
-    slab = trimesh.creation.box([1.6, 1.6, 0.02])
-    camera = Camera.static(K, T, SIZE, SIZE, world_to_camera=look_at([0.0, -0.45, 0.35], [0.0, 0.0, 0.03]))
-    frames = render_rgbd([Mesh(box.vertices, box.faces), Mesh(slab.vertices, slab.faces)],
-                         np.stack([truth, np.repeat(make_pose(t=[0, 0, -0.01])[None], T, 0)]), camera,
-                         colors=np.array([[200, 40, 40], [150, 140, 120]], np.uint8))
-    masks = np.array([f.mask == 1 for f in frames])
-    seq = ArraySequence(np.array([f.color for f in frames]), np.array([f.depth for f in frames]), K=K,
-                        masks=masks.astype(np.uint8))
+    seq, camera, masks = _turning_box([0.08, 0.05, 0.06], truth)
     fused = []
 
     def mesh_fn(seq, camera, masks, anchor, *, poses_world=None, **kwargs):
