@@ -146,7 +146,8 @@ def test_reconstruction_stages_run_open3d_single_threaded(rigid_video, monkeypat
     monkeypatch.setattr(track, "track_instance", lambda *a, **k: seen.append(o3d.utility.get_max_threads()) or real(*a, **k))
     before = o3d.utility.get_max_threads()
     reconstruct(rigid_video[0], ReconConfig(cache=False))
-    assert seen == [1, 1] and o3d.utility.get_max_threads() == before
+    # the still cylinder, the sliding box, and the box again with its mesh of all views (retrack_rigid)
+    assert seen == [1, 1, 1] and o3d.utility.get_max_threads() == before
 
 
 def test_no_objects_is_an_empty_scene_said_clearly():
