@@ -14,7 +14,7 @@ from ovow.recon.backends import get_backend, list_backends, parse_backend_option
 from ovow.recon.geometry import render_rgbd
 from ovow.recon.motion import MotionConfig, classify_motion, measure_motion
 from ovow.recon.pipeline import ReconConfig, reconstruct
-from ovow.scene import Camera, Ground, Mesh, Motion, invert_se3, make_pose
+from ovow.scene import Camera, Ground, Mesh, Motion, invert_se3, make_pose, rotation_angle_deg
 from ovow.synth.toy import look_at
 
 SIZE = 112
@@ -345,8 +345,9 @@ def test_a_mover_found_deformable_on_its_one_view_mesh_is_judged_on_the_mesh_of_
 
 def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     """The one-view mesh of a mug seen with its handle edge-on has the loop filled, and a registration
-    spins it as the handle turns into profile (suite 4d seed 10); the mesh fused over all frames with the
-    first track's poses has the loop, and tracking again with it gives the poses the scene keeps."""
+    spins it as the handle turns into profile (suite 4d seed 10); the mover is tracked again with the mesh
+    fused over all frames with the first track's poses, and the scene keeps the second track's poses (here a
+    fake track spins only the one-view mesh)."""
     from ovow.recon.mesh import reconstruct_mesh
     from ovow.recon.pipeline import _build_instance
     from ovow.recon.segment import Track
@@ -376,7 +377,7 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
 
     def spun_deg(inst) -> float:
         rel = [inst.poses[t] @ invert_se3(inst.poses[anchor]) @ truth[anchor] @ invert_se3(truth[t]) for t in range(T)]
-        return max(np.degrees(np.arccos(np.clip((np.trace(r[:3, :3]) - 1) / 2, -1, 1))) for r in rel)
+        return max(rotation_angle_deg(r[:3, :3]) for r in rel)
 
     inst, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(), {})
     assert inst.motion == Motion.RIGID, record

@@ -72,7 +72,7 @@ class ReconConfig:
     #: track a rigid mover again with the mesh fused over all frames, and keep those poses: the one-view mesh of
     #: a mug seen with its handle edge-on has the handle's loop filled, and as the handle turns into profile a
     #: wrong spin fits that blob better than the true turn (suite 4d seed 10, no masks: 156 deg off; tracked
-    #: again, 0.85 deg). The first track's poses, good near the anchor, are enough to fuse a better mesh
+    #: again, 0.85 deg; with the true masks that mug is not held either way, BENCHMARKS.md session 19)
     retrack_rigid: bool = True
     assemble: bool = True  #: hand the scene to physics assembly (stage 4)
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
