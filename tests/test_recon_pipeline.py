@@ -367,9 +367,11 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
 
     def track_fn(seq, camera, masks, mesh, anchor, pose_anchor, config=None):
         poses = truth @ (invert_se3(truth[anchor]) @ pose_anchor)
-        if not any(mesh is m for m in fused):  # the one-view mesh: spun off by 30 deg from frame 4 on
-            spin = make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0), [0, 0, 1])[:3, :3])
-            poses[4:] = poses[4:] @ spin
+        if any(mesh is m for m in fused):  # told apart in the record by its fit
+            return TrackResult(poses, np.full(T, 0.9), np.full(T, 0.002), [3])
+        # the one-view mesh: spun off by 30 deg from frame 4 on
+        spin = make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0), [0, 0, 1])[:3, :3])
+        poses[4:] = poses[4:] @ spin
         return TrackResult(poses, np.ones(T), np.full(T, 0.001), [])
 
     track = Track("red_box_0", masks, anchor_frame=anchor)
@@ -382,5 +384,9 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     inst, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(), {})
     assert inst.motion == Motion.RIGID, record
     assert spun_deg(inst) < 0.1
-    once, _ = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(retrack_rigid=False), {})
+    # the record describes the track kept, not the first one
+    assert (record["median_fitness"], record["reregistered"], record["rmse_m"]) == pytest.approx((0.9, 1, 0.002))
+    assert record["rotation_deg"] == pytest.approx(measure_motion(inst.poses, np.zeros(T)).rotation_deg)
+    once, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(retrack_rigid=False), {})
     assert spun_deg(once) == pytest.approx(30.0, abs=0.1)  # the first track's poses, kept before
+    assert (record["median_fitness"], record["reregistered"], record["rmse_m"]) == pytest.approx((1.0, 0, 0.001))

@@ -322,8 +322,12 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     elif motion == Motion.RIGID and refused is not None:
         mesh, poses = refused
         if config.retrack_rigid:
-            poses = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor],
-                          config=config.track).poses
+            result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor], config=config.track)
+            poses = result.poses
+            # the record describes the poses kept (the class stays: it was judged with the shape residual)
+            kept = timed("motion", measure_motion, poses, result.rmse, anchor=anchor, fitness=result.fitness,
+                         extent=extent, vertices=mesh.vertices, config=config.motion)
+            evidence = replace(kept, motion=motion)
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
