@@ -400,6 +400,35 @@ def test_a_component_covering_two_tracks_of_two_colours_is_split_between_them():
     assert any(frames[2].all() for frames in tr.frames)
 
 
+def test_what_a_track_held_of_a_neighbour_before_they_were_told_apart_is_handed_back():
+    # a still can (columns 0-9) and a tube 1 cm in front of it coming closer, 1 mm a frame (columns 10-19); in
+    # frames 0-4 the tube's inside (columns 10-14) is in the can's component, from frame 5 on in the tube's
+    from ovow.recon.segment import hand_back
+
+    T, h, w = 8, 12, 20
+    yy, xx = np.mgrid[0:h, 0:w]
+    depths = [np.where(xx < 10, 1.0, 0.99 - 0.001 * t) for t in range(T)]
+
+    def world_of(t, depth):
+        return np.stack([xx * 0.005, yy * 0.005, depth], axis=-1)
+
+    def tracks_of(cut):
+        can = {t: xx < (cut if t < 5 else 10) for t in range(T)}
+        return [can, {t: xx >= (cut if t < 5 else 10) for t in range(T)}]
+
+    red_brown = [np.where((xx < 10)[..., None], [200, 30, 30], [110, 70, 40]).astype(np.uint8)] * T
+    can, tube = hand_back(tracks_of(15), depths, red_brown, world_of, 5, SegmentConfig())
+    for t in range(T):
+        assert (can[t] == (xx < 10)).all() and (tube[t] == (xx >= 10)).all(), t
+    # the tube's inside in the can's colour: nothing says it is not the can's (colour decides with geometry)
+    all_red = [np.full((h, w, 3), [200, 30, 30], np.uint8)] * T
+    can, tube = hand_back(tracks_of(15), depths, all_red, world_of, 5, SegmentConfig())
+    assert all((can[t] == (xx < 15)).all() for t in range(5))
+    # a can's own pixels stay: the same tracks told apart from the start are left as they are
+    can, tube = hand_back(tracks_of(10), depths, red_brown, world_of, 5, SegmentConfig())
+    assert all((can[t] == (xx < 10)).all() and (tube[t] == (xx >= 10)).all() for t in range(T))
+
+
 def test_distinct_colours_touching_at_a_few_pixels_are_not_joined():
     # two colour regions meeting at a flat seam are one object (a print), unless the seam is only a few
     # pixels long: a bottle's edge behind a can's rim says nothing about them being one

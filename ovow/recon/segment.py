@@ -27,7 +27,8 @@ default replaces the paper's Qwen3-VL + SAM3 with geometry:
    covers two instances of two colours seen just before is split between them; a second piece
    of an occluded instance joins it; tracks broken by a short gap are joined, and so are
    tracks that are pieces of one object (seen apart in some frames only, keeping their
-   distance as they move).
+   distance as they move). Then, walking back from the last frame, what a track held of a
+   neighbour before the two were told apart goes back to the neighbour (:func:`hand_back`).
 5. Instances whose largest mask is under ``tau_area`` pixels, or seen in too few frames,
    are dropped; labels come from the labeller (``red_box_0``).
 """
@@ -148,6 +149,10 @@ class SegmentConfig:
     #: nearest: above it the mask took in that neighbour (an occluder moving off reveals pixels farther back)
     took_in_share: float = 0.1
     took_in_frames: int = 3
+    #: m: a track's pixel farther than this from the track's points of the next frame, and within
+    #: hand_back_reach of a neighbour's there (at most half as far), was the neighbour's (:func:`hand_back`)
+    hand_back_near: float = 0.005
+    hand_back_reach: float = 0.015
     seed: int = 0  #: RANSAC and subsampling
 
 
@@ -711,7 +716,7 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         return world, cam[..., 2].astype(np.float32), color, frame_components(world, cam, color, valid, planes,
                                                                              support, min_pixels, cfg)
 
-    depths = []  # working-resolution depth per frame, for took_in
+    depths, colours = [], []  # working-resolution depth and colour per frame, for hand_back and took_in
     # a frame's components do not depend on other frames: two threads find them (NumPy, OpenCV and SciPy
     # release the GIL for part of it: 1.3 times as fast on 2 cores), the tracker takes them in frame order
     with ThreadPoolExecutor(_FRAME_THREADS) as pool:
@@ -721,9 +726,11 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
         for t, (world, z, color, labels) in enumerate(found):
             tracker.update(t, labels, world, lab_colour(color))
             depths.append(z)
+            colours.append(color)
     min_frames = max(1, int(np.ceil(cfg.min_frames_share * T)))
     kept, dropped = [], []
-    candidates = tracker.merged()
+    candidates = hand_back(tracker.merged(), depths, colours, lambda t, z: to_world(grid_points(z, Ks), camera, t),
+                           min_pixels, cfg)
     shares = took_in(candidates, np.array(depths), cfg)
     for j, frames in enumerate(candidates):
         masks = np.zeros((T, H, W), bool)
@@ -743,6 +750,66 @@ def decompose(seq, camera: Camera, config: SegmentConfig = SegmentConfig(), *, l
     tracks = [Track(label, masks, desc, steady_anchor(masks.reshape(T, -1).sum(1), spans, share, cfg))
               for (label, desc), (masks, spans, share) in zip(names, kept)]
     return Decomposition(tracks, planes, support, dropped)
+
+
+def hand_back(tracks: list[dict[int, np.ndarray]], depths: list[np.ndarray], colours: list[np.ndarray],
+              world_of: Callable, min_pixels: int, cfg: SegmentConfig) -> list[dict[int, np.ndarray]]:
+    """``tracks`` with the pixels a track held of a neighbour, before the two were told apart, given back.
+
+    Tracking runs forwards, so a region that one component holds of two objects until they
+    are told apart goes to one track: a tube's inside, touching the can behind it, is the
+    can's until the tube has moved off it, then the tube's; later the can, in one component
+    with the tube, is the tube's for a while (suite 4d seed 9: the can's mesh took in the
+    tube's inside, and the can was found deformable). An object hardly moves in a frame, so
+    walking back from the last frame, a track's pixel of frame ``t`` farther than
+    ``hand_back_near`` from the track's points at ``t + 1`` and within ``hand_back_reach``
+    of a neighbour's there, at most half as far, was the neighbour's: it moves to the nearest
+    such neighbour, when they are at least ``min_pixels`` and their colour is nearer the
+    neighbour's than the track's (at ``t + 1``). Frames where a track is not seen at ``t + 1``
+    leave its pixels as they are.
+
+    ``tracks``: per track ``{frame: (h, w) bool}`` at working resolution (changed in place and
+    returned); ``depths``, ``colours`` the working-resolution frames (m, RGB uint8);
+    ``world_of(t, depth)`` their (h, w, 3) world points.
+    """
+    from scipy.spatial import cKDTree
+
+    T = len(depths)
+    if T < 2:
+        return tracks
+    later = world_of(T - 1, depths[T - 1])
+    for t in range(T - 2, -1, -1):
+        now = world_of(t, depths[t])
+        seen = [j for j, fr in enumerate(tracks) if t + 1 in fr and fr[t + 1].any()]
+        trees = {j: cKDTree(later[tracks[j][t + 1]]) for j in seen}
+        lab_now, lab_later = lab_colour(colours[t]), lab_colour(colours[t + 1])
+        for a in seen:
+            if t not in tracks[a] or not tracks[a][t].any() or len(seen) < 2:
+                continue
+            rows, cols = np.nonzero(tracks[a][t])
+            pts = now[rows, cols]
+            own = trees[a].query(pts)[0]
+            far = np.flatnonzero(own > cfg.hand_back_near)
+            if len(far) < min_pixels:
+                continue
+            others = [b for b in seen if b != a]
+            dist = np.stack([trees[b].query(pts[far], distance_upper_bound=cfg.hand_back_reach)[0] for b in others])
+            nearest = np.argmin(dist, axis=0)
+            d_b = dist[nearest, np.arange(len(far))]
+            for k, b in enumerate(others):
+                take = far[(nearest == k) & (d_b < cfg.hand_back_reach) & (own[far] > 2 * d_b)]
+                if len(take) < min_pixels:
+                    continue
+                mine = colour_of(lab_now[rows[take], cols[take]])
+                if (np.linalg.norm(mine - colour_of(lab_later[tracks[b][t + 1]]))
+                        >= np.linalg.norm(mine - colour_of(lab_later[tracks[a][t + 1]]))):
+                    continue
+                given = np.zeros_like(tracks[a][t])
+                given[rows[take], cols[take]] = True
+                tracks[a][t] = tracks[a][t] & ~given
+                tracks[b][t] = tracks[b][t] | given if t in tracks[b] else given
+        later = now
+    return tracks
 
 
 def mask_span(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, mask: np.ndarray) -> float:
