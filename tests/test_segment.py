@@ -424,9 +424,12 @@ def test_what_a_track_held_of_a_neighbour_before_they_were_told_apart_is_handed_
     all_red = [np.full((h, w, 3), [200, 30, 30], np.uint8)] * T
     can, tube = hand_back(tracks_of(15), depths, all_red, world_of, 5, SegmentConfig())
     assert all((can[t] == (xx < 15)).all() for t in range(5))
-    # a can's own pixels stay: the same tracks told apart from the start are left as they are
-    can, tube = hand_back(tracks_of(10), depths, red_brown, world_of, 5, SegmentConfig())
-    assert all((can[t] == (xx < 10)).all() and (tube[t] == (xx >= 10)).all() for t in range(T))
+    # a can's own pixels stay: the same tracks told apart from the start are left as they are, under a
+    # sensor's depth noise too (4 mm)
+    noisy = [z + np.random.default_rng(t).normal(0.0, 0.004, z.shape) for t, z in enumerate(depths)]
+    for frames in (depths, noisy):
+        can, tube = hand_back(tracks_of(10), frames, red_brown, world_of, 5, SegmentConfig())
+        assert all((can[t] == (xx < 10)).all() and (tube[t] == (xx >= 10)).all() for t in range(T))
 
 
 def test_distinct_colours_touching_at_a_few_pixels_are_not_joined():
