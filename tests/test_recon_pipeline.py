@@ -347,7 +347,8 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     """The one-view mesh of a mug seen with its handle edge-on has the loop filled, and a registration
     spins it as the handle turns into profile (suite 4d seed 10); the mover is tracked again with the mesh
     fused over all frames with the first track's poses, and the scene keeps the second track's poses (here a
-    fake track spins only the one-view mesh)."""
+    fake track spins only the one-view mesh), unless the second track turns the object far more than the first
+    (a flip and back)."""
     from ovow.recon.mesh import reconstruct_mesh
     from ovow.recon.pipeline import _build_instance
     from ovow.recon.segment import Track
@@ -357,7 +358,7 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     truth = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(6.0 * t), [0, 0, 1])[:3, :3],
                                 [0.01 * t, 0.0, 0.03]) for t in range(T)])
     seq, camera, masks = _turning_box([0.08, 0.05, 0.06], truth)
-    fused = []
+    fused, flipped = [], []
 
     def mesh_fn(seq, camera, masks, anchor, *, poses_world=None, **kwargs):
         mesh, pose = reconstruct_mesh(seq, camera, masks, anchor, poses_world=poses_world, **kwargs)
@@ -368,6 +369,8 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     def track_fn(seq, camera, masks, mesh, anchor, pose_anchor, config=None):
         poses = truth @ (invert_se3(truth[anchor]) @ pose_anchor)
         if any(mesh is m for m in fused):  # told apart in the record by its fit
+            if flipped:  # frames 1-3 turned a half turn: 360 deg more turning than the first track
+                poses[1:4] = poses[1:4] @ make_pose(trimesh.transformations.rotation_matrix(np.pi, [0, 0, 1])[:3, :3])
             return TrackResult(poses, np.full(T, 0.9), np.full(T, 0.002), [3])
         # the one-view mesh: spun off by 30 deg from frame 4 on
         spin = make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0), [0, 0, 1])[:3, :3])
@@ -390,3 +393,20 @@ def test_a_rigid_mover_is_tracked_again_with_the_mesh_of_all_views():
     once, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(retrack_rigid=False), {})
     assert spun_deg(once) == pytest.approx(30.0, abs=0.1)  # the first track's poses, kept before
     assert (record["median_fitness"], record["reregistered"], record["rmse_m"]) == pytest.approx((1.0, 0, 0.001))
+    flipped.append(True)
+    kept, record = _build_instance(track, seq, camera, Ground(), fns, ReconConfig(), {})
+    assert spun_deg(kept) == pytest.approx(30.0, abs=0.1)  # the first track's poses, not the flip
+    assert (record["median_fitness"], record["reregistered"]) == pytest.approx((1.0, 0))
+
+
+def test_a_spin_about_an_axis_of_symmetry_is_no_turn():
+    # a can spun by ICP about its axis turns nothing that shows; a tilt does
+    from ovow.recon.pipeline import _turned_deg
+
+    spin = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0 * t), [0, 0, 1])[:3, :3])
+                     for t in range(5)])
+    assert _turned_deg(spin, None) == pytest.approx(120.0)
+    assert _turned_deg(spin, np.array([0.0, 0.0, 1.0])) == pytest.approx(0.0, abs=1e-6)
+    tilt = np.stack([make_pose(trimesh.transformations.rotation_matrix(np.radians(30.0 * t), [1, 0, 0])[:3, :3])
+                     for t in range(5)])
+    assert _turned_deg(tilt, np.array([0.0, 0.0, 1.0])) == pytest.approx(120.0, abs=1e-6)

@@ -157,11 +157,12 @@ def nearest_surface_distance(vertices: np.ndarray, faces: np.ndarray, points: np
     return scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(points, np.float32))).numpy().astype(np.float64)
 
 
-def symmetry_axis(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.01, n: int = 1000) -> np.ndarray | None:
+def symmetry_axis(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.01, n: int = 1000,
+                  moment_tol: float = 0.02) -> np.ndarray | None:
     """Axis (3,) (object frame) of a continuous rotational symmetry of the mesh, or None.
 
     Candidates are the principal axes of inertia whose other two moments are equal within
-    2 % (all three for a sphere); a candidate is accepted when rotating surface samples
+    ``moment_tol`` (2 %; all three for a sphere); a candidate is accepted when rotating surface samples
     about it (through the centroid) by two generic angles moves none of them (95th
     percentile) farther than ``tol`` x the bounding-box diagonal from the surface.
     Rotation errors are meaningless about such an axis, so the pose metrics skip these
@@ -175,7 +176,7 @@ def symmetry_axis(vertices: np.ndarray, faces: np.ndarray, *, tol: float = 0.01,
     axes = np.asarray(mesh.principal_inertia_vectors, np.float64)
     scale = max(float(np.abs(moments).max()), 1e-18)
     candidates = [
-        axes[k] for k in range(3) if abs(moments[(k + 1) % 3] - moments[(k + 2) % 3]) <= 0.02 * scale
+        axes[k] for k in range(3) if abs(moments[(k + 1) % 3] - moments[(k + 2) % 3]) <= moment_tol * scale
     ]
     if not candidates:
         return None

@@ -46,7 +46,7 @@ from ovow.recon.overlap import resolve_overlaps
 from ovow.recon.segment import Decomposition, SegmentConfig, Track
 from ovow.recon.threads import open3d_single_threaded
 from ovow.recon.track import TrackConfig, lock_static
-from ovow.scene import Camera, Ground, Instance, Lighting, Mesh, Motion, Scene, invert_se3, thaw
+from ovow.scene import Camera, Ground, Instance, Lighting, Mesh, Motion, Scene, invert_se3, rotation_angle_deg, thaw
 
 log = logging.getLogger("ovow.recon")
 
@@ -74,6 +74,11 @@ class ReconConfig:
     #: wrong spin fits that blob better than the true turn (suite 4d seed 10, no masks: 156 deg off; tracked
     #: again, 0.85 deg; with the true masks that mug is not held either way, BENCHMARKS.md session 19)
     retrack_rigid: bool = True
+    #: deg: ... unless the second track turns the object this much more than the first did (:func:`_turned_deg`:
+    #: summed over frame-to-frame turns, spins about an axis of symmetry left out). A mug does not flip in a frame:
+    #: with the true masks the second track of seed 10's mug turns 397 deg (steps up to 34 deg, its first frames
+    #: flipped) where the first turns 144 and the truth 148 (without masks: first 403, second 246)
+    retrack_max_extra_turn_deg: float = 90.0
     assemble: bool = True  #: hand the scene to physics assembly (stage 4)
     cloud_points: int = 60000  #: background points (world) handed to assembly for the ground search
     cache: bool = True  #: look up / store results in the stage-output cache
@@ -264,6 +269,30 @@ def _support_for(track: Track, others: list[Track], seq, camera: Camera, support
     return support
 
 
+#: a reconstructed surface of revolution (seed 10's vase, no masks) is round to a voxel or two and its two
+#: equal moments of inertia 2.2 % apart, not within the bench's 1 % and 2 %; a mug's handle moves 5+ cm
+_SYMMETRY_TOL = 0.03  #: share of the diagonal a turn about the axis may move the surface (95th percentile)
+_SYMMETRY_MOMENT_TOL = 0.05
+
+
+def _turned_deg(poses: np.ndarray, axis: np.ndarray | None) -> float:
+    """deg: the sum of an object's frame-to-frame turns over ``poses`` (T, 4, 4), less their spin about ``axis``
+    (object frame; None: no axis of symmetry), which moves nothing (a can, a dumbbell spun by ICP)."""
+    rel = np.linalg.inv(poses[:-1]) @ poses[1:]  # object-frame steps: the axis is the mesh's
+    R = rel[:, :3, :3]
+    if axis is not None:
+        # swing-twist: the twist about the axis is the rotation whose quaternion keeps the axis part of R's
+        from scipy.spatial.transform import Rotation
+
+        q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+        along = (q[:, :3] @ axis)[:, None] * axis
+        twist = np.concatenate([along, q[:, 3:]], axis=1)
+        norm = np.linalg.norm(twist, axis=1, keepdims=True)
+        twist = np.where(norm > 1e-12, twist / np.maximum(norm, 1e-12), [0.0, 0.0, 0.0, 1.0])
+        R = (Rotation.from_quat(q) * Rotation.from_quat(twist).inv()).as_matrix()
+    return float(np.sum(rotation_angle_deg(R))) if len(R) else 0.0
+
+
 def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns: dict, config: ReconConfig,
                     timings: dict, ground: Ground | None = None, others: np.ndarray | None = None
                     ) -> tuple[Instance, dict]:
@@ -322,12 +351,16 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
     elif motion == Motion.RIGID and refused is not None:
         mesh, poses = refused
         if config.retrack_rigid:
-            result = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor], config=config.track)
-            poses = result.poses
-            # the record describes the poses kept (the class stays: it was judged with the shape residual)
-            kept = timed("motion", measure_motion, poses, result.rmse, anchor=anchor, fitness=result.fitness,
-                         extent=extent, vertices=mesh.vertices, config=config.motion)
-            evidence = replace(kept, motion=motion)
+            second = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor], config=config.track)
+            from ovow.bench.shapes import symmetry_axis
+
+            axis = symmetry_axis(mesh.vertices, mesh.faces, tol=_SYMMETRY_TOL, moment_tol=_SYMMETRY_MOMENT_TOL)
+            if _turned_deg(second.poses, axis) <= _turned_deg(poses, axis) + config.retrack_max_extra_turn_deg:
+                result, poses = second, second.poses
+                # the record describes the poses kept (the class stays: it was judged with the shape residual)
+                kept = timed("motion", measure_motion, poses, result.rmse, anchor=anchor, fitness=result.fitness,
+                             extent=extent, vertices=mesh.vertices, config=config.motion)
+                evidence = replace(kept, motion=motion)
     elif motion == Motion.DEFORMABLE:
         from ovow.recon.deform import track_deformable
 
