@@ -777,14 +777,13 @@ def hand_back(tracks: list[dict[int, np.ndarray]], depths: list[np.ndarray], col
     T = len(depths)
     if T < 2:
         return tracks
-    later = world_of(T - 1, depths[T - 1])
+    later, lab_later = world_of(T - 1, depths[T - 1]), lab_colour(colours[T - 1])
     for t in range(T - 2, -1, -1):
-        now = world_of(t, depths[t])
+        now, lab_now = world_of(t, depths[t]), lab_colour(colours[t])
         seen = [j for j, fr in enumerate(tracks) if t + 1 in fr and fr[t + 1].any()]
-        trees = {j: cKDTree(later[tracks[j][t + 1]]) for j in seen}
-        lab_now, lab_later = lab_colour(colours[t]), lab_colour(colours[t + 1])
-        for a in seen:
-            if t not in tracks[a] or not tracks[a][t].any() or len(seen) < 2:
+        trees = {j: cKDTree(later[tracks[j][t + 1]]) for j in seen} if len(seen) > 1 else {}
+        for a in trees:
+            if t not in tracks[a] or not tracks[a][t].any():
                 continue
             rows, cols = np.nonzero(tracks[a][t])
             pts = now[rows, cols]
@@ -808,7 +807,7 @@ def hand_back(tracks: list[dict[int, np.ndarray]], depths: list[np.ndarray], col
                 given[rows[take], cols[take]] = True
                 tracks[a][t] = tracks[a][t] & ~given
                 tracks[b][t] = tracks[b][t] | given if t in tracks[b] else given
-        later = now
+        later, lab_later = now, lab_now
     return tracks
 
 
