@@ -83,6 +83,23 @@ def test_identical_scenes_score_perfectly():
     assert math.isnan(m["vertex_err_cm"])  # no deformable object: does not apply
 
 
+def test_the_same_surface_meshed_anew_scores_far_below_the_chamfer_target():
+    import trimesh
+
+    gt = box_scene(2)
+    # the same cubes with every face split in four: the same surface, other surface samples
+    fine = []
+    for inst in gt.instances:
+        v, f = trimesh.remesh.subdivide(inst.mesh.vertices, inst.mesh.faces)
+        fine.append(dataclasses.replace(inst, mesh=Mesh(v, f, vertex_colors=np.tile(COLOUR, (len(v), 1)))))
+    m = evaluate(gt, gt.with_instances(fine))
+    # issue 6's target is 4 mm RMS (0.16 cm^2); two samplings of one surface must not use up a tenth of it
+    assert 0.0 < m["chamfer_l2"] < 0.016, m["chamfer_l2"]
+    assert m["fscore_1cm"] == pytest.approx(1.0)
+    coarse = evaluate(gt, gt.with_instances(fine), config=MetricsConfig(surface_samples=2000))
+    assert coarse["chamfer_l2"] > 5 * m["chamfer_l2"]  # the floor falls as the samples grow
+
+
 def test_shift_of_5cm():
     gt = box_scene(2)
     m = evaluate(gt, shifted(gt, [0.05, 0.0, 0.0]))
@@ -351,3 +368,18 @@ def test_config_is_honoured():
     assert loose["chamfer_l2"] > 100.0 and loose["motion_acc"] == 1.0
     with pytest.raises(BenchError, match="no objects"):
         evaluate(gt.with_instances([]), gt)
+
+
+def test_the_seen_share_of_each_true_surface():
+    # three 10 cm cubes on the ground, the camera in front of the middle one and above them all:
+    # the middle cube shows its front and top (2 of 6 faces), the outer two also the side facing the camera
+    gt = box_scene(3, moving=False)
+    rows = []
+    evaluate(gt, gt, objects=rows)
+    assert [r["seen"] for r in rows] == pytest.approx([0.5, 1 / 3, 0.5], abs=0.02)
+    # a 4 cm cube right behind the middle one: the camera sees none of it
+    behind = Instance("small_3", "static", _box_mesh([0.04, 0.04, 0.04]), np.repeat(make_pose(t=[0.0, 0.08, 0.02])[None], T_FRAMES, axis=0))
+    hidden = gt.with_instances(gt.instances + (behind,))
+    rows = []
+    evaluate(hidden, hidden, objects=rows)
+    assert rows[-1]["seen"] == 0.0 and [r["seen"] for r in rows[:3]] == pytest.approx([0.5, 1 / 3, 0.5], abs=0.02)

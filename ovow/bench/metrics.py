@@ -41,6 +41,9 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
   the reconstruction covers (:mod:`ovow.bench.photometric`). Without input frames the
   ground truth re-rendered by the same renderer is the target.
 
+Per-object rows (``objects=``) also hold ``seen``: the share of the true surface any frame
+sees (:func:`seen_fractions`), which tells a hidden object from a badly reconstructed one.
+
 NaN marks a metric that does not apply (no rigid object for ``rot_err_deg``, ...).
 """
 
@@ -112,18 +115,26 @@ class MetricsConfig:
     obb_samples: int = 50_000
     #: stratified samples inside each object for the Object-IoU (error below 0.01, see shapes.py)
     iou_samples: int = 4000
-    #: surface samples per object for Chamfer-L2 / F-score
-    surface_samples: int = 2000
+    #: surface samples per object for Chamfer-L2 / F-score. Two samplings of one surface
+    #: lie apart by about half their spacing: on the suite's true meshes (4d, seeds 0-11)
+    #: a mesh against itself resampled scores 0.074 cm^2 (2.7 mm RMS, up to 0.22) with
+    #: 2000 samples, 0.008 cm^2 (0.9 mm) with 20 000, so the floor is far below what is measured
+    surface_samples: int = 20_000
     #: a matched pair with zero IoU still counts as matched when its centroids are this close (m)
     match_radius: float = 0.10
     #: rotational-symmetry test tolerance, fraction of the object's bounding-box diagonal
     symmetry_tol: float = 0.01
     #: PL images are rendered with their longer side at most this many pixels (speed)
     pl_max_side: int = 256
-    #: surface samples per deformable object and frame for the per-frame Chamfer
-    deform_samples: int = 1500
+    #: surface samples per deformable object and frame for the per-frame Chamfer (the
+    #: sampling floor as for ``surface_samples``)
+    deform_samples: int = 20_000
     #: per-frame deformable metrics on at most this many frames, uniformly spread (speed)
     deform_max_frames: int = 27
+    #: frames (uniformly spread) over which each true object's seen share of surface is counted
+    seen_frames: int = 27
+    #: m: a surface sample is seen when the camera's ray to it hits nothing nearer than this before it
+    seen_tol: float = 0.001
     #: seed of every sampled quantity (metrics are deterministic)
     seed: int = 0
 
@@ -341,10 +352,43 @@ def evaluate(
 
     out.update(_pose_errors(gt, gts, preds, pairs, config, rows))
     if objects is not None:
+        for i, seen in enumerate(seen_fractions(gt_c, gts, config)):
+            rows[i]["seen"] = seen
         objects.extend(rows[i] for i in range(n_gt))
     out.update(_deformable_errors(gts, preds, pairs, config))
     out["pl"] = _photometric(gt_c, pred, frames, video, config)
     return out
+
+
+def seen_fractions(gt: Scene, objects: list[_Object], config: MetricsConfig) -> list[float]:
+    """Per true object, the share of its surface samples the camera sees in at least one frame.
+
+    A sample is seen at frame t when it projects into the image in front of the camera and
+    the ray from the camera centre to it meets no surface of any object more than
+    ``seen_tol`` before it (itself included: the far side of an object is not seen). What
+    no frame sees no depth-based method can measure: this tells an object that was
+    reconstructed badly from one that was hidden (per-object rows only, no scene mean).
+    """
+    from ovow.recon.geometry import raycasting_scene
+
+    cam = gt.camera
+    seen = [np.zeros(len(o.samples.faces), bool) for o in objects]
+    for t in eval_frames(gt.n_frames, config.seen_frames):
+        t = int(t)
+        o3d, scene = raycasting_scene(((o.inst.world_vertices(t), o.inst.mesh.faces) for o in objects),
+                                      "the seen share of the ground truth (ovow.bench)")
+        origin = cam.camera_to_world(t)[:3, 3]
+        for o, mask in zip(objects, seen):
+            points = o.surface(t)
+            x = points @ cam.world_to_camera[t][:3, :3].T + cam.world_to_camera[t][:3, 3]
+            uv = x[:, :2] / np.maximum(x[:, 2:], 1e-9) @ cam.K[t][:2, :2].T + cam.K[t][:2, 2]
+            inside = (x[:, 2] > 0) & (uv >= -0.5).all(axis=1) & (uv[:, 0] < cam.width - 0.5) & (uv[:, 1] < cam.height - 0.5)
+            ray = points - origin
+            dist = np.linalg.norm(ray, axis=1)
+            rays = np.hstack([np.broadcast_to(origin, ray.shape), ray / np.maximum(dist, 1e-12)[:, None]])
+            hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+            mask |= inside & (hit >= dist - config.seen_tol)
+    return [float(m.mean()) for m in seen]
 
 
 def _pose_errors(gt: Scene, gts, preds, pairs, config: MetricsConfig, rows: dict) -> dict[str, float]:
