@@ -86,3 +86,31 @@ def test_a_knife_edge_support_gets_a_foot_unless_no_tilt_is_asked_for():
     feet = assemble(scene, ground="scene").meta["assembly"]["feet_m"]
     assert abs(feet["box_0"] - 0.01) < 1e-3  # filled up to the box's own bottom
     assert assemble(scene, ground="scene", foot_tilt_deg=0.0).meta["assembly"]["feet_m"] == {}
+
+
+def _lying_dumbbell():
+    """Two 3 cm discs on a 12 cm bar lying along X on the ground: it rests on the two discs' rims."""
+    parts = []
+    turn = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # cylinder axis Z -> X
+    for x in (-0.06, 0.06):
+        disc = trimesh.creation.cylinder(radius=0.03, height=0.02, sections=48)
+        disc.apply_transform(make_pose(R=turn, t=[x, 0.0, 0.03]))
+        parts.append(disc)
+    bar = trimesh.creation.cylinder(radius=0.008, height=0.12, sections=24)
+    bar.apply_transform(make_pose(R=turn, t=[0.0, 0.0, 0.03]))
+    parts.append(bar)
+    dumbbell = trimesh.boolean.union(parts, engine="manifold")
+    return Instance("dumbbell_0", "static", Mesh(dumbbell.vertices, dumbbell.faces), make_pose()[None].repeat(2, 0))
+
+
+def test_a_dumbbell_on_its_rims_gets_a_pad_under_each_disc_and_nothing_under_its_bar():
+    scene = _scene(_lying_dumbbell())
+    out = assemble(scene, ground="scene")
+    assert set(out.meta["assembly"]["feet_m"]) == {"dumbbell_0"}  # two rims: a knife edge
+    inst = out.instances[0]
+    surface = trimesh.Trimesh(inst.world_vertices(0), inst.mesh.faces).sample(20_000, seed=0)
+    # one hull under both discs laid a plate from disc to disc, 2 cm under the bar
+    assert not ((np.abs(surface[:, 0]) < 0.045) & (surface[:, 2] < 0.015)).any()
+    assert out.instances[0].mesh.volume < scene.instances[0].mesh.volume * 1.02
+    report = verify(out, **HULL)
+    assert report.stable and report.valid, report.table()

@@ -10,8 +10,8 @@ observed part of it is where the camera saw it.
 A rigid body stands on the ground only when the vertical projection of its centre of mass
 lies inside its support polygon (the convex hull of its contact with the ground). Where it
 does not, the hidden space under the object is filled by the smallest "foot" that makes it
-stand: the convex hull of the object's points up to the lowest height ``h`` whose
-cross-section (in plan) holds the centre of mass, together with their vertical
+stand: under each part of the object below the lowest height ``h`` whose cross-section
+(in plan) holds the centre of mass, the convex hull of that part and its vertical
 projection on the ground, less whatever other object occupies that space. The foot only
 adds matter below what was reconstructed, in the shadow of the object (where the camera,
 looking down at it, cannot have seen empty space); it is bounded by
@@ -114,16 +114,28 @@ def _with_foot(inst: Instance, world: np.ndarray, h: float, others: list[Instanc
     from ovow.solids import hull, solid
 
     bottom = world[:, 2].min()  # on the ground within the contact tolerance: the foot ends there too
-    low = world[world[:, 2] <= bottom + h]
-    floor = low.copy()
-    floor[:, 2] = bottom
-    foot = hull(np.concatenate([low, floor]), "object feet")
+    body = solid(world, inst.mesh.faces, "object feet")
+    # a foot under each part of the object below h, not one hull under them all: a dumbbell lying on
+    # its discs gets a pad under each disc (their hull still holds its centre of mass), where one hull
+    # laid a plate under its bar from disc to disc, 2-3 cm below the bar (suite 4d seeds 1, 6, 9, 10)
+    foot, low = None, []
+    # 0.1 mm above h: a face lying at h (a can's bottom above the lump it rests on) is part of the foot
+    for part in body.trim_by_plane((0.0, 0.0, -1.0), -(bottom + h + 1e-4)).decompose():
+        points = np.asarray(part.to_mesh().vert_properties, np.float64)[:, :3]
+        floor = points.copy()
+        floor[:, 2] = bottom
+        pad = hull(np.concatenate([points, floor]), "object feet")
+        foot = pad if foot is None else foot + pad
+        low.append(points)
+    if foot is None:
+        return None
+    low = np.concatenate(low)
     lo, hi = low.min(axis=0), low.max(axis=0)
     for other in others:  # the space under the object may be a neighbour's: the foot does not take it
         v = other.world_vertices(0)
         if (v.max(axis=0) >= lo).all() and (v.min(axis=0) <= hi).all():
             foot = foot - solid(v, other.mesh.faces, "object feet")
-    parts = (solid(world, inst.mesh.faces, "object feet") + foot).decompose()
+    parts = (body + foot).decompose()
     if not parts:
         return None
     out = max(parts, key=lambda m: m.volume()).to_mesh()
