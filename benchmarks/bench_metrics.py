@@ -31,11 +31,12 @@ def main() -> None:
     for motion in args.motions.split(","):
         gt = compose(SynthConfig(seed=0, motion=motion, n_frames=args.frames, size=args.size, n_objects=args.objects))
         pred = gt_noise(gt, seed=1)
-        evaluate(gt, pred)  # warm-up: imports (open3d, trimesh, scipy) are not the metric's cost
+        # the per-object rows too (``objects=``), as ``ovow bench`` asks for them, with each true surface's seen share
+        evaluate(gt, pred, objects=[])  # warm-up: imports (open3d, trimesh, scipy) are not the metric's cost
         times, cpu = [], []
         for _ in range(args.runs):
             start, start_cpu = time.perf_counter(), time.process_time()
-            evaluate(gt, pred)
+            evaluate(gt, pred, objects=[])
             times.append(time.perf_counter() - start)
             cpu.append(time.process_time() - start_cpu)
         # CPU time too: on a shared machine wall time mostly measures the other jobs

@@ -77,7 +77,7 @@ def test_identical_scenes_score_perfectly():
     m = evaluate(scene, scene)
     for key in ("scene_iou_aabb", "scene_iou_obb", "object_iou", "fscore_1cm", "fscore_2cm", "fscore_5cm", "motion_acc"):
         assert m[key] == pytest.approx(1.0, abs=1e-12), key
-    assert m["chamfer_l2"] == 0.0 and m["trans_err_cm"] == 0.0 and m["count_err"] == 0.0
+    assert m["chamfer_l2"] == pytest.approx(0.0, abs=1e-9) and m["trans_err_cm"] == 0.0 and m["count_err"] == 0.0
     assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-4)
     assert m["pl"] == pytest.approx(0.0, abs=1e-9)
     assert math.isnan(m["vertex_err_cm"])  # no deformable object: does not apply
@@ -92,12 +92,14 @@ def test_the_same_surface_meshed_anew_scores_far_below_the_chamfer_target():
     for inst in gt.instances:
         v, f = trimesh.remesh.subdivide(inst.mesh.vertices, inst.mesh.faces)
         fine.append(dataclasses.replace(inst, mesh=Mesh(v, f, vertex_colors=np.tile(COLOUR, (len(v), 1)))))
-    m = evaluate(gt, gt.with_instances(fine))
-    # issue 6's target is 4 mm RMS (0.16 cm^2); two samplings of one surface must not use up a tenth of it
-    assert 0.0 < m["chamfer_l2"] < 0.016, m["chamfer_l2"]
+    m = evaluate(gt, gt.with_instances(fine), config=MetricsConfig(surface_samples=2000))
+    # samples are measured to the other surface, not to its samples: no floor (two samplings of a 10 cm cube
+    # lie 0.09 cm^2 apart at 2000 samples, more than half of issue 6's 4 mm RMS target, 0.16 cm^2)
+    assert m["chamfer_l2"] < 1e-6, m["chamfer_l2"]
     assert m["fscore_1cm"] == pytest.approx(1.0)
-    coarse = evaluate(gt, gt.with_instances(fine), config=MetricsConfig(surface_samples=2000))
-    assert coarse["chamfer_l2"] > 5 * m["chamfer_l2"]  # the floor falls as the samples grow
+    # ... and a surface 2 mm off scores its 2 mm
+    off = evaluate(gt, shifted(gt.with_instances(fine), [0.0, 0.0, 0.002]))
+    assert off["chamfer_l2"] < 0.04 + 1e-6  # at most (2 mm)^2, faces parallel to the shift are not off at all
 
 
 def test_shift_of_5cm():
@@ -109,8 +111,11 @@ def test_shift_of_5cm():
     assert m["object_iou"] == pytest.approx(1 / 3, abs=0.01)
     assert m["trans_err_cm"] == pytest.approx(5.0, abs=0.05)
     assert m["rot_err_deg"] == pytest.approx(0.0, abs=1e-4)
-    assert m["fscore_5cm"] > 0.99 > 0.5 > m["fscore_1cm"]
-    assert m["chamfer_l2"] > 1.0  # cm^2: most points are 1-5 cm from the other surface
+    # the faces across the shift lie exactly 5 cm from the other cube (one in six: at the F@5cm threshold)
+    assert m["fscore_5cm"] > 0.8 > 0.5 > m["fscore_1cm"]
+    # cm^2: the four faces along the shift are half on the other cube and half 0-5 cm off it (25/6 cm^2), one
+    # face across is 5 cm off (25), the other inside the other cube, min(y, 10-y, z, 10-z) from its faces (25/6)
+    assert m["chamfer_l2"] == pytest.approx((4 * 25 / 6 + 25 + 25 / 6) / 6, rel=0.03)
 
 
 def test_per_object_rows_are_what_the_means_are_made_of():

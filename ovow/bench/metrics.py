@@ -17,7 +17,8 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
   "Object-IoU"), mean over the evaluation frames, summed over matched pairs and divided
   by ``max(n_gt, n_pred)``: every unmatched object, on either side, counts 0.
 - ``chamfer_l2`` (cm^2, mean over matched pairs) and ``fscore_1cm/2cm/5cm`` (unmatched
-  count 0, like Object-IoU) between surface samples of matched objects.
+  count 0, like Object-IoU) of matched objects: each one's surface samples measured to the
+  other's surface (:func:`~ovow.bench.shapes.chamfer_fscore`).
 - ``rot_err_deg``: for rigid ground-truth objects, per frame, the geodesic angle between
   the predicted and true rotation *since frame 0* (``R(t) R(0)^T``), so it does not
   depend on the canonical frame a reconstructed mesh was built in, and the smallest over the
@@ -115,20 +116,18 @@ class MetricsConfig:
     obb_samples: int = 50_000
     #: stratified samples inside each object for the Object-IoU (error below 0.01, see shapes.py)
     iou_samples: int = 4000
-    #: surface samples per object for Chamfer-L2 / F-score. Two samplings of one surface
-    #: lie apart by about half their spacing: on the suite's true meshes (4d, seeds 0-11)
-    #: a mesh against itself resampled scores 0.074 cm^2 (2.7 mm RMS, up to 0.22) with
-    #: 2000 samples, 0.008 cm^2 (0.9 mm) with 20 000, so the floor is far below what is measured
-    surface_samples: int = 20_000
+    #: surface samples per object for Chamfer-L2 / F-score, each measured to the other mesh's surface
+    #: (:func:`~ovow.bench.shapes.chamfer_fscore`: no sampling floor; the count only sets the noise)
+    surface_samples: int = 10_000
     #: a matched pair with zero IoU still counts as matched when its centroids are this close (m)
     match_radius: float = 0.10
     #: rotational-symmetry test tolerance, fraction of the object's bounding-box diagonal
     symmetry_tol: float = 0.01
     #: PL images are rendered with their longer side at most this many pixels (speed)
     pl_max_side: int = 256
-    #: surface samples per deformable object and frame for the per-frame Chamfer (the
-    #: sampling floor as for ``surface_samples``)
-    deform_samples: int = 20_000
+    #: surface samples per deformable object and frame for the per-frame Chamfer (scored on up to
+    #: ``deform_max_frames`` frames: fewer than ``surface_samples``)
+    deform_samples: int = 5000
     #: per-frame deformable metrics on at most this many frames, uniformly spread (speed)
     deform_max_frames: int = 27
     #: frames (uniformly spread) over which each true object's seen share of surface is counted
@@ -200,8 +199,10 @@ class _Object:
         local = s.inside.mean(axis=0) if len(s.inside) else self.inst.local_vertices(t).mean(axis=0)
         return self.inst.poses[t][:3, :3] @ local + self.inst.poses[t][:3, 3]
 
-    def surface(self, t: int) -> np.ndarray:
-        return self.samples.points(self.inst.local_vertices(t), self.inst.poses[t])
+    def surface(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Surface samples, vertices and faces at frame t (common frame), as :func:`chamfer_fscore` takes them."""
+        vertices = self.inst.world_vertices(t)
+        return self.samples.points(vertices), vertices, self.inst.mesh.faces
 
 
 def _symmetric_labels(gt: Scene, objects: list[_Object], tol: float) -> set[str]:
@@ -379,7 +380,7 @@ def seen_fractions(gt: Scene, objects: list[_Object], config: MetricsConfig) -> 
                                       "the seen share of the ground truth (ovow.bench)")
         origin = cam.camera_to_world(t)[:3, 3]
         for o, mask in zip(objects, seen):
-            points = o.surface(t)
+            points = o.surface(t)[0]
             x = points @ cam.world_to_camera[t][:3, :3].T + cam.world_to_camera[t][:3, 3]
             uv = x[:, :2] / np.maximum(x[:, 2:], 1e-9) @ cam.K[t][:2, :2].T + cam.K[t][:2, 2]
             inside = (x[:, 2] > 0) & (uv >= -0.5).all(axis=1) & (uv[:, 0] < cam.width - 0.5) & (uv[:, 1] < cam.height - 0.5)
@@ -445,7 +446,7 @@ def _deformable_errors(gts, preds, pairs, config: MetricsConfig) -> dict[str, fl
                 errors.append(np.linalg.norm(vp - vg, axis=1))
             else:
                 errors.append(nearest_surface_distance(vp, p.mesh.faces, vg))
-            chamfers.append(chamfer_fscore(ps.points(vp), gs.points(vg), ())[0])
+            chamfers.append(chamfer_fscore((ps.points(vp), vp, p.mesh.faces), (gs.points(vg), vg, g.mesh.faces), ())[0])
         vol_g = _signed_volumes(np.stack([g.local_vertices(t) for t in range(T)]), g.mesh.faces)
         vol_p = _signed_volumes(np.stack([p.local_vertices(t) for t in range(T)]), p.mesh.faces)  # every frame: cheap
         dvol.append(np.abs((vol_p / vol_p[0] - 1.0) - (vol_g / vol_g[0] - 1.0)))

@@ -123,23 +123,27 @@ class SurfaceSamples:
 
 
 def chamfer_fscore(
-    pred: np.ndarray, gt: np.ndarray, thresholds: tuple[float, ...] = (0.01, 0.02, 0.05)
+    pred: tuple[np.ndarray, np.ndarray, np.ndarray],
+    gt: tuple[np.ndarray, np.ndarray, np.ndarray],
+    thresholds: tuple[float, ...] = (0.01, 0.02, 0.05),
 ) -> tuple[float, list[float]]:
-    """Chamfer-L2 (m^2) and F-scores between two surface point sets.
+    """Chamfer-L2 (m^2) and F-scores between two surfaces.
 
     Parameters
     ----------
-    pred, gt : (N, 3) and (M, 3) points on the predicted and ground-truth surfaces, metres
+    pred, gt : ``(samples (N, 3), vertices (V, 3), faces (F, 3))`` of the predicted and ground-truth
+        surfaces, metres: points sampled on each mesh, and the mesh
     thresholds : distances tau (m) of the F-scores
 
-    Chamfer-L2 is ``0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2)``
-    (the squared form of Mescheder et al. 2019). F-score at tau is the harmonic mean of
-    precision (fraction of pred points within tau of gt) and recall (the converse).
+    Chamfer-L2 is ``0.5 * (mean_p d(p, G)^2 + mean_g d(g, P)^2)`` (the squared form of Mescheder
+    et al. 2019), with each side's samples measured to the other side's *surface* (exact, not to its
+    samples): two samplings of one surface lie apart by about half their spacing, which would
+    score a perfect reconstruction 0.07 cm^2 (2.7 mm RMS) at 2000 samples on suite 4d's objects.
+    F-score at tau is the harmonic mean of precision (fraction of pred samples within tau of the
+    true surface) and recall (the converse).
     """
-    from scipy.spatial import cKDTree
-
-    d_pg = cKDTree(gt).query(pred)[0]
-    d_gp = cKDTree(pred).query(gt)[0]
+    d_pg = nearest_surface_distance(gt[1], gt[2], pred[0])
+    d_gp = nearest_surface_distance(pred[1], pred[2], gt[0])
     chamfer = 0.5 * (float(np.mean(d_pg**2)) + float(np.mean(d_gp**2)))
     scores = []
     for tau in thresholds:
