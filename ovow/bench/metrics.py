@@ -370,20 +370,18 @@ def seen_fractions(gt: Scene, objects: list[_Object], config: MetricsConfig) -> 
     no frame sees no depth-based method can measure: this tells an object that was
     reconstructed badly from one that was hidden (per-object rows only, no scene mean).
     """
-    from ovow.recon.geometry import raycasting_scene
+    from ovow.recon.geometry import project, raycasting_scene, transform
 
     cam = gt.camera
     seen = [np.zeros(len(o.samples.faces), bool) for o in objects]
     for t in eval_frames(gt.n_frames, config.seen_frames):
         t = int(t)
-        o3d, scene = raycasting_scene(((o.inst.world_vertices(t), o.inst.mesh.faces) for o in objects),
-                                      "the seen share of the ground truth (ovow.bench)")
+        surfaces = [o.surface(t) for o in objects]
+        o3d, scene = raycasting_scene(((v, f) for _, v, f in surfaces), "the seen share of the ground truth (ovow.bench)")
         origin = cam.camera_to_world(t)[:3, 3]
-        for o, mask in zip(objects, seen):
-            points = o.surface(t)[0]
-            x = points @ cam.world_to_camera[t][:3, :3].T + cam.world_to_camera[t][:3, 3]
-            uv = x[:, :2] / np.maximum(x[:, 2:], 1e-9) @ cam.K[t][:2, :2].T + cam.K[t][:2, 2]
-            inside = (x[:, 2] > 0) & (uv >= -0.5).all(axis=1) & (uv[:, 0] < cam.width - 0.5) & (uv[:, 1] < cam.height - 0.5)
+        for (points, _, _), mask in zip(surfaces, seen):
+            rows, cols, z = project(transform(points, cam.world_to_camera[t]), cam.K[t])
+            inside = (z > 0) & (rows >= 0) & (rows < cam.height) & (cols >= 0) & (cols < cam.width)
             ray = points - origin
             dist = np.linalg.norm(ray, axis=1)
             rays = np.hstack([np.broadcast_to(origin, ray.shape), ray / np.maximum(dist, 1e-12)[:, None]])

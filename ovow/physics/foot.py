@@ -118,18 +118,18 @@ def _with_foot(inst: Instance, world: np.ndarray, h: float, others: list[Instanc
     # a foot under each part of the object below h, not one hull under them all: a dumbbell lying on
     # its discs gets a pad under each disc (their hull still holds its centre of mass), where one hull
     # laid a plate under its bar from disc to disc, 2-3 cm below the bar (suite 4d seeds 1, 6, 9, 10)
-    foot, low = None, []
     # 0.1 mm above h: a face lying at h (a can's bottom above the lump it rests on) is part of the foot
-    for part in body.trim_by_plane((0.0, 0.0, -1.0), -(bottom + h + 1e-4)).decompose():
+    below = body.trim_by_plane((0.0, 0.0, -1.0), -(bottom + h + 1e-4))
+    foot = None
+    for part in below.decompose():
         points = np.asarray(part.to_mesh().vert_properties, np.float64)[:, :3]
         floor = points.copy()
         floor[:, 2] = bottom
         pad = hull(np.concatenate([points, floor]), "object feet")
         foot = pad if foot is None else foot + pad
-        low.append(points)
     if foot is None:
         return None
-    low = np.concatenate(low)
+    low = np.asarray(below.to_mesh().vert_properties, np.float64)[:, :3]
     lo, hi = low.min(axis=0), low.max(axis=0)
     for other in others:  # the space under the object may be a neighbour's: the foot does not take it
         v = other.world_vertices(0)
