@@ -373,3 +373,68 @@ def test_a_square_tile_is_not_taken_for_a_mug(yaw):
     mesh, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground())
     plain, _ = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), config=MeshConfig(revolution_max_appendage=0.0))
     assert np.array_equal(mesh.faces, plain.faces) and np.allclose(mesh.vertices, plain.vertices)
+
+
+def _outside(mesh: Mesh, pose, truth: Mesh) -> float:
+    """m^3 of the mesh (posed) outside ``truth`` (at identity)."""
+    import manifold3d
+
+    def solid(v, f):
+        return manifold3d.Manifold(manifold3d.Mesh(np.asarray(v, np.float32), np.asarray(f, np.uint32)))
+
+    return (solid(transform(mesh.vertices, pose), mesh.faces) - solid(truth.vertices, truth.faces)).volume()
+
+
+def test_a_box_behind_a_pole_is_not_completed_past_its_seen_faces():
+    """A pole in front of a box's front corner hides both the space in front of the corner and, rotated, the
+    shadow behind the box: the half turn keeps both, fins past the box's faces. The seen surface, its half turn
+    and both dropped onto the support bound the completion (measured: 45 cm^3 outside the box against 171)."""
+    import manifold3d
+
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    box = _box([0.1, 0.1, 0.08])
+    box = Mesh(box.vertices @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T, box.faces)
+    pole = _solid(manifold3d.Manifold.cylinder(0.09, 0.02, -1.0, 48).translate([0.1, 0.0, 0.0]))
+    camera = _camera(target=(0.0, 0.0, 0.04), azimuth=0.0, elevation=30.0)
+    seq, masks = _view([box, pole], camera)
+    mesh, pose, iou, plain, plain_pose, iou_plain = _with_and_without(seq, camera, masks(0), box, symmetric_hull=False)
+    volume = 0.1 * 0.1 * 0.08
+    assert _outside(mesh, pose, box) < 0.1 * volume < 0.15 * volume < _outside(plain, plain_pose, box)
+    assert iou > 0.9 and iou > iou_plain + 0.08, (iou, iou_plain)  # measured 0.93 against 0.81
+
+
+def _orbit(azimuths, target=(0.0, 0.0, 0.04), distance=0.45, elevation=30.0) -> Camera:
+    E = []
+    for az in np.radians(azimuths):
+        el = np.radians(elevation)
+        eye = np.asarray(target) + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        E.append(look_at(eye, target))
+    return Camera(np.repeat(_K[None], len(E), axis=0), np.stack(E), 200, 200)
+
+
+def test_a_side_hidden_at_the_anchor_is_taken_from_the_views_that_see_it():
+    """A pole beside a box hides the box's end at the anchor; the orbiting camera sees the box's top there later.
+    The space under what the views see is the box's (it lies outside the anchor's mask), and the half-turn axis is
+    placed with the whole seen surface, not the anchor's part of it (which puts it 1 cm off and cuts the end)."""
+    import manifold3d
+
+    box = _box([0.1, 0.14, 0.07])
+    pole = _solid(manifold3d.Manifold.cylinder(0.12, 0.03, -1.0, 48).translate([0.1, 0.06, 0.0]))
+    camera = _orbit([0, -15, -30, -45, -60])
+    meshes = [box, pole, _slab()]
+    seq = render_rgbd(meshes, np.repeat(np.repeat(np.eye(4)[None, None], 5, axis=1), 3, axis=0), camera)
+    masks, others = (np.stack([f.mask == k for f in seq]) for k in (1, 2))
+    mesh, pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground(), others=others)
+    plain, plain_pose = reconstruct_mesh(seq, camera, masks, 0, support=Ground(), others=others,
+                                         config=MeshConfig(view_admission=False, axis_all_views=False))
+    assert mesh.watertight
+    iou, iou_plain = _iou(mesh, pose, box), _iou(plain, plain_pose, box)
+    assert iou > 0.93 and iou > iou_plain + 0.08, (iou, iou_plain)  # measured 0.96 against 0.82
+    # the box's end behind the pole is there: the true surface lies near the mesh everywhere (measured: 90th
+    # percentile 1.9 mm against 19)
+    from ovow.bench.shapes import SurfaceSamples, nearest_surface_distance
+
+    truth = SurfaceSamples.build(box.vertices, box.faces, 5000).points(box.vertices)
+    far = [np.percentile(nearest_surface_distance(transform(m.vertices, p), m.faces, truth), 90)
+           for m, p in ((mesh, pose), (plain, plain_pose))]
+    assert far[0] < 0.004 < 0.01 < far[1], far

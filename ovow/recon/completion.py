@@ -9,8 +9,12 @@ objects resting on a support remove them, each only where the seen surface agree
    axis (boxes, cylinders, bowls, bottles, balls), so the hidden side is the rotated seen side:
    keep ``H ∩ rot180(H)``. The axis is the one that maps the observed surface into ``H`` with the
    fewest "violations" (reflected surface landing in seen free space), the one nearest the centre of
-   the seen footprint among equally good axes. The mesh stage then puts each hidden face where its
-   seen twin's fused TSDF says (:func:`mirrored_tsdf`), not at the carving margin of ``H``.
+   the seen footprint among equally good axes (the surface every view saw counts). The mesh stage then
+   puts each hidden face where its seen twin's fused TSDF says (:func:`mirrored_tsdf`), not at the
+   carving margin of ``H``. Where both a voxel and its image are hidden (a nearer object hides the space
+   in front of a box's corner, and the shadow behind it), the half turn alone keeps fins: what is kept
+   must also lie inside the convex hull of the seen surface, its half turn, and both dropped onto the
+   support (:func:`_in_symmetric_hull`).
 2. **Revolution** (when the surface fits it). Cans, cups, vases, tubes and cones are surfaces of
    revolution: rotating the observed surface by any angle about the axis keeps it in ``H``. When
    it does (``revolution_max_violation``), a voxel stays only when its ring about the axis is in
@@ -92,7 +96,8 @@ _WALL_REACH_CELLS = 2
 
 def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, foreign: np.ndarray,
              surface_pts: np.ndarray, up: np.ndarray, support_d: float | None, config,
-             eye: np.ndarray | None = None, unknown: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+             eye: np.ndarray | None = None, unknown: np.ndarray | None = None,
+             also_seen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Completed occupancy (N,) bool over the grid (see module docstring), and the half-turn axis point (3,)
     when the half turn completed it, alone or with a lying revolution (None for a standing surface of revolution: its
     seen radii bound it already).
@@ -112,6 +117,8 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
         facing it); None: the half-turn axis is kept
     unknown : (N,) bool, voxels outside ``H`` that no view saw free (hidden behind another object):
         they do not make a ring free
+    also_seen : (Q, 3) surface points that other views saw and the anchor did not, fusion frame: they place
+        the half-turn axis and bound its completion too
     """
     from scipy import ndimage
 
@@ -122,8 +129,14 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
     probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
     axis = _half_turn_axis(grid, tolerant, probe_s, probe_h, up, config.symmetry_slack)
-    keep = _half_turn_kept(grid, occ, axis, up)
-    mirror = axis
+    turn = axis
+    if also_seen is not None and len(also_seen):
+        # the half turn's axis is placed with what the other views saw too; the revolution test keeps the
+        # anchor's: a thin wall turned about an axis 2 mm off leaves H (a pipe: 1.4 % -> 11.5 %)
+        extra = also_seen[rng.choice(len(also_seen), min(len(also_seen), 1000), replace=False)]
+        turn = _half_turn_axis(grid, tolerant, np.concatenate([probe_s, extra]), probe_h, up, config.symmetry_slack)
+    keep = _half_turn_kept(grid, occ, turn, up)
+    mirror = turn
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
     if config.revolution_completion and support_d is not None:
@@ -136,7 +149,7 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
         if violation <= config.revolution_max_violation:
             if eye is not None:
                 axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
-                keep = _half_turn_kept(grid, occ, axis, up)
+            keep = _half_turn_kept(grid, occ, axis, up)
             revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
                                          config, surface_pts, eye)
             keep &= revolved
@@ -145,11 +158,36 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
             lying = _lying_axis(grid, not_free, probe_s, up, support_d, config)
             if lying is not None:
                 keep &= _lying_kept(grid, not_free, *lying, up, support_d, config, surface_pts, eye)
+    if mirror is not None and support_d is not None and config.symmetric_hull:
+        pts = surface_pts if also_seen is None else np.concatenate([surface_pts, also_seen])
+        keep &= _in_symmetric_hull(grid, keep, pts, mirror, up, support_d, config.hull_tol_voxels)
     # the TSDF reaches ``trunc_voxels`` behind the seen surface, more than a cup's wall: keep less of it
     behind = observed & (tsdf * config.trunc_voxels >= -config.band_voxels)
     band = ndimage.binary_dilation(behind.reshape(grid.shape), iterations=1).ravel()
     # ... and none of it inside a vessel: the band of the rim's inner face would close a narrow neck
     return occ & (keep | (band & ~hollow)), mirror
+
+
+def _in_symmetric_hull(grid, keep: np.ndarray, surface_pts: np.ndarray, axis: np.ndarray, up: np.ndarray,
+                       support_d: float, tol_voxels: float) -> np.ndarray:
+    """(N,) bool: voxels of ``keep`` inside the convex hull of the seen surface, its half turn and both
+    dropped onto the support, grown by ``tol_voxels``."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    both = np.concatenate([surface_pts, _rotate(surface_pts, axis, up, np.pi)])
+    dropped = both - (both @ up + support_d)[:, None] * up
+    try:
+        hull = ConvexHull(np.concatenate([both, dropped]))
+    except QhullError:
+        return np.ones_like(keep)
+    idx = np.flatnonzero(keep)
+    c = grid.centers(idx)
+    inside = np.ones(len(idx), bool)
+    for eq in hull.equations:
+        inside &= c @ eq[:3] + eq[3] <= tol_voxels * grid.voxel
+    out = np.zeros_like(keep)
+    out[idx[inside]] = True
+    return out
 
 
 def mirrored_tsdf(grid, tsdf: np.ndarray, observed: np.ndarray, index: np.ndarray, axis: np.ndarray, up: np.ndarray

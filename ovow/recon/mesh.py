@@ -11,7 +11,9 @@ weights we build the solid from the depth itself, on one voxel grid in the objec
    Anywhere in the image a voxel lying in front of the measured surface is free space and is
    carved. Candidates are the voxels inside the anchor's (dilated) mask frustum and above the
    support plane, so what stays is the visible surface plus everything hidden behind it down
-   to the support (objects rest on something). When a nearer object hides the bottom (it rises
+   to the support (objects rest on something). Space a nearer object hides at the anchor is a
+   candidate too where another view sees it inside the object's mask (a side the camera sees
+   only later). When a nearer object hides the bottom (it rises
    above the visible bottom next to it: it stands in front, not under), the hidden space straight
    below the seen surface is admitted too, down to the support. When something rests on the
    object and hides its top (its lowest edge lies on our top, along our width), the hidden space
@@ -90,6 +92,23 @@ class MeshConfig:
     #: half-turn axes within this fraction of the fewest violations compete on nearness to the centre of the
     #: seen footprint (0: ties only; 0.02 let the axis drift towards the camera while the least volume decided)
     symmetry_slack: float = 0.0
+    #: the half turn keeps only what lies inside the convex hull of the seen surface, its half turn and both
+    #: dropped onto the support (grown by ``hull_tol_voxels``): where a nearer object hides the space in front
+    #: of a box's corner and, turned, the shadow behind it, the half turn alone kept both as fins past the
+    #: box's faces (suite 4d seed 7's box, GT masks: CD-L2 0.49 -> 0.34 cm^2; seed 3's can 0.69 -> 0.40)
+    symmetric_hull: bool = True
+    hull_tol_voxels: float = 1.0
+    #: the half-turn axis is placed (and the hull taken) with the surface the other views saw as well as the
+    #: anchor's: with the anchor's part alone, a box whose end a neighbour hides at the anchor got its axis
+    #: 1 cm off, and its end, seen from other frames, cut away
+    axis_all_views: bool = True
+    #: space hidden at the anchor (something nearer is seen there) and outside its mask frustum is the
+    #: object's too where a view sees it inside the object's mask, on its surface or at most
+    #: ``view_reach_fraction`` x its seen extent behind it: the side a neighbour hides at the anchor, which the
+    #: moving camera sees later, was cut at the anchor's frustum (suite 4d seed 7's box, no masks: 19 mm of
+    #: its seen surface off the mesh at the 90th percentile, and its tracked pose turned 22 deg to fit)
+    view_admission: bool = True
+    view_reach_fraction: float = 1.0
     #: the completion always keeps what lies this far behind the seen surface (seen asymmetric parts)
     band_voxels: float = 2.0
     #: complete surfaces of revolution ring by ring, and continue their seen cavities down
@@ -205,8 +224,10 @@ def reconstruct_mesh(seq, camera: Camera, masks: np.ndarray, anchor: int, *, sup
         occ[idx[_below_seen_bottom(grid.centers(idx), anchor_pts, up, plane_d, grid.voxel, eye)]] = False
     mirror = None
     if config.symmetric_completion:
+        also_seen = _seen_only_in_views(seq, camera, core, views, ref_to_cam, anchor_pts, grid.voxel) \
+            if config.axis_all_views and not config.soft_template else None
         occ, axis = complete(grid, occ, field, observed, foreign, anchor_pts, up, plane_d, config, eye=eye,
-                             unknown=unknown)
+                             unknown=unknown, also_seen=also_seen)
         occ |= held_up
         mirror = None if axis is None else (axis, up)
     mesh_v, mesh_f = _surface(grid, occ, field, observed, config, mirror=mirror)
@@ -486,6 +507,9 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
             held[held] = under_seen(seen_pts[held], on_top, up, grid.voxel)
             log.debug("something rests on the object: %d hidden voxels under it are held up", int(held.sum()))
             admitted |= held
+    if config.view_admission and views and not config.soft_template:
+        admitted |= _seen_in_views(seen_pts, behind & ~admitted, seq, camera, core, views, ref_to_cam, margin,
+                                   config.view_reach_fraction * float(np.ptp(anchor_pts, axis=0).max()))
     # outside our own mask (hidden by another object, or in the dilation ring next to one) and along a
     # contact with another mask only up to our highest seen point: what hides the space above is resting
     # on us (a mug on a book)
@@ -540,6 +564,44 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     held_up = np.zeros(n, bool)
     held_up[cand[held & ~carved]] = True
     return occ, tsdf, observed, foreign, held_up, unknown
+
+
+def _seen_in_views(points: np.ndarray, which: np.ndarray, seq, camera, core, views, ref_to_cam, margin: float,
+                   reach: float) -> np.ndarray:
+    """(N,) bool: ``points[which]`` that some view sees in the object's mask, on its surface or at most
+    ``reach`` behind it."""
+    idx = np.flatnonzero(which)
+    hit = np.zeros(len(idx), bool)
+    for t in views:
+        rows, cols, z = project(transform(points[idx], ref_to_cam[t]), camera.K[t])
+        vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+        d = np.zeros(len(idx), np.float32)
+        d[vis] = seq[t].depth[rows[vis], cols[vis]]
+        m = np.zeros(len(idx), bool)
+        m[vis] = core[t][rows[vis], cols[vis]]
+        hit |= m & (d > 0) & (z >= d - margin) & (z <= d + reach)
+    out = np.zeros(len(which), bool)
+    out[idx[hit]] = True
+    return out
+
+
+def _seen_only_in_views(seq, camera, core, views, ref_to_cam, anchor_pts: np.ndarray, voxel: float,
+                        per_view: int = 500) -> np.ndarray:
+    """(Q, 3) fusion-frame points of the object's surface that the views saw, farther than a voxel and a half
+    from every point the anchor saw (up to ``per_view`` from each view)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    found = []
+    for t in views:
+        pts, _ = backproject(seq[t].depth, camera.K[t], core[t])
+        if len(pts) > per_view:
+            pts = pts[rng.choice(len(pts), per_view, replace=False)]
+        found.append(transform(pts, invert_se3(ref_to_cam[t])))
+    if not found:
+        return np.zeros((0, 3))
+    pts = np.concatenate(found)
+    return pts[cKDTree(anchor_pts).query(pts, distance_upper_bound=1.5 * voxel)[0] > 1.5 * voxel]
 
 
 def _foot_hidden_in_front(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, ref_to_cam: np.ndarray,
