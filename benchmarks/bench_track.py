@@ -7,7 +7,7 @@ Ground-truth masks, camera and ground; the mesh comes from the mesh stage (as in
 Per object: median ms/frame over ``--repeat`` runs; median translation error (mm) of the object
 frame and median rotation error (deg, since the anchor) over frames; the mean rotation error
 since frame 0, as ``ovow bench`` scores it (``rot_err_deg``); rotation left out for objects with
-a continuous rotational symmetry (``ovow.bench.shapes.symmetry_axis``), which get the mean error
+a continuous rotational symmetry (``ovow.surfaces.symmetry_axis``), which get the mean error
 of where their symmetry axis points instead (observable, unlike the spin about it).
 """
 
@@ -27,10 +27,10 @@ def angle(R: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     args = parse_args(__doc__, [3, 5])
-    from ovow.bench.shapes import symmetry_axis
     from ovow.recon.mesh import reconstruct_mesh
     from ovow.recon.track import track_instance
     from ovow.scene import invert_se3
+    from ovow.surfaces import symmetry_axis
 
     rows = []
     for seed, seq, gt, inst, masks, anchor in objects(args, "ovow_bench_track_"):

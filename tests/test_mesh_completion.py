@@ -432,7 +432,7 @@ def test_a_side_hidden_at_the_anchor_is_taken_from_the_views_that_see_it():
     assert iou > 0.93 and iou > iou_plain + 0.08, (iou, iou_plain)  # measured 0.96 against 0.82
     # the box's end behind the pole is there: the true surface lies near the mesh everywhere (measured: 90th
     # percentile 1.9 mm against 19)
-    from ovow.bench.shapes import SurfaceSamples, nearest_surface_distance
+    from ovow.surfaces import SurfaceSamples, nearest_surface_distance
 
     truth = SurfaceSamples.build(box.vertices, box.faces, 5000).points(box.vertices)
     far = [np.percentile(nearest_surface_distance(transform(m.vertices, p), m.faces, truth), 90)

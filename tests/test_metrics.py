@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 
 from ovow.bench.boxes import aabb_as_box, aabb_union_iou, box_union_iou, gravity_frame
 from ovow.bench.metrics import BenchError, MetricsConfig, eval_frames, evaluate, in_camera0
-from ovow.bench.shapes import Solid, solid_iou, symmetry_axis, symmetry_rotations
+from ovow.bench.shapes import Solid, solid_iou
 from ovow.scene import Camera, Ground, Instance, Mesh, Scene, make_pose
+from ovow.surfaces import symmetry_axis, symmetry_rotations
 from ovow.synth.toy import look_at, toy_scene
 
 T_FRAMES = 5

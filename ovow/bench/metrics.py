@@ -22,9 +22,9 @@ Definitions (keys of the dict :func:`evaluate` returns; units in :data:`METRICS`
 - ``rot_err_deg``: for rigid ground-truth objects, per frame, the geodesic angle between
   the predicted and true rotation *since frame 0* (``R(t) R(0)^T``), so it does not
   depend on the canonical frame a reconstructed mesh was built in, and the smallest over the
-  true mesh's discrete symmetries (:func:`ovow.bench.shapes.symmetry_rotations`: a box
+  true mesh's discrete symmetries (:func:`ovow.surfaces.symmetry_rotations`: a box
   turned by a half turn is not wrong); objects with a
-  continuous rotational symmetry are left out (:func:`ovow.bench.shapes.symmetry_axis`,
+  continuous rotational symmetry are left out (:func:`ovow.surfaces.symmetry_axis`,
   or ``gt.meta["symmetric"]``, a list of labels). ``trans_err_cm``: per frame, the
   distance between the predicted and true mesh centroids. Per object the median over
   frames (issue 6: "median over frames"; a short flip or a lost frame does not dominate),
@@ -64,17 +64,10 @@ from ovow.bench.boxes import (
     oriented_box,
     transform_box,
 )
-from ovow.bench.shapes import (
-    Solid,
-    SurfaceSamples,
-    chamfer_fscore,
-    nearest_surface_distance,
-    solid_iou,
-    symmetry_axis,
-    symmetry_rotations,
-)
+from ovow.bench.shapes import Solid, chamfer_fscore, solid_iou
 from ovow.errors import OvowError
 from ovow.scene import Ground, Instance, Motion, Scene, invert_se3, rotation_angle_deg
+from ovow.surfaces import SurfaceSamples, nearest_surface_distance, raycasting_scene, symmetry_axis, symmetry_rotations
 
 #: key -> (unit, True when higher is better, short column title); the order of the table
 METRICS: dict[str, tuple[str, bool, str]] = {
@@ -370,7 +363,7 @@ def seen_fractions(gt: Scene, objects: list[_Object], config: MetricsConfig) -> 
     no frame sees no depth-based method can measure: this tells an object that was
     reconstructed badly from one that was hidden (per-object rows only, no scene mean).
     """
-    from ovow.recon.geometry import project, raycasting_scene, transform
+    from ovow.recon.geometry import project, transform
 
     cam = gt.camera
     seen = [np.zeros(len(o.samples.faces), bool) for o in objects]

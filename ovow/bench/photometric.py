@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ovow.recon.geometry import raycasting_scene
 from ovow.scene import Mesh, Scene
+from ovow.surfaces import raycasting_scene
 
 #: colour of surfaces without vertex colours or texture (linear 0..1)
 DEFAULT_GREY = 0.5

@@ -7,12 +7,10 @@ integer coordinates, depth along the optical axis in metres, ``0`` where there i
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import numpy as np
 
-from ovow.errors import require
 from ovow.scene import Camera, Mesh
+from ovow.surfaces import raycasting_scene
 
 
 def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -141,24 +139,6 @@ def sample_surface(mesh: Mesh, n: int, *, seed: int = 0) -> tuple[np.ndarray, np
     if len(points) < n // 2:  # even sampling rejects too many on tiny meshes: top up uniformly
         points, faces = trimesh.sample.sample_surface(tm, n, seed=seed)
     return np.asarray(points), np.asarray(tm.face_normals[faces])
-
-
-def raycasting_scene(triangles: Iterable[tuple[np.ndarray, np.ndarray]], feature: str = "ray-cast rendering"):
-    """``(open3d, RaycastingScene)`` holding the given triangle meshes; mesh ``i`` gets geometry id ``i``.
-
-    Parameters
-    ----------
-    triangles : ``(vertices, faces)`` pairs: (V, 3) metres, in the frame the rays (or queries) use, and (F, 3) indices
-    feature : what needs Open3D, for the error raised when it is not installed
-    """
-    o3d = require("open3d", feature)
-    scene = o3d.t.geometry.RaycastingScene()
-    for vertices, faces in triangles:
-        scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)),
-        )
-    return o3d, scene
 
 
 def _rays(camera: Camera, t: int) -> np.ndarray:

@@ -352,7 +352,7 @@ def _build_instance(tr: Track, seq, camera: Camera, support: Ground | None, fns:
         mesh, poses = refused
         if config.retrack_rigid:
             second = timed("track", fns["track"], seq, camera, masks, mesh, anchor, poses[anchor], config=config.track)
-            from ovow.bench.shapes import symmetry_axis
+            from ovow.surfaces import symmetry_axis
 
             axis = symmetry_axis(mesh.vertices, mesh.faces, tol=_SYMMETRY_TOL, moment_tol=_SYMMETRY_MOMENT_TOL)
             if _turned_deg(second.poses, axis) <= _turned_deg(poses, axis) + config.retrack_max_extra_turn_deg:
