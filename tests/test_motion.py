@@ -156,6 +156,12 @@ def test_a_still_object_whose_tracked_pose_slid_is_not_deformable():
     for config, deforming in ((MotionConfig(), False), (MotionConfig(anchor_fit_radius=0.0), True)):
         distance, free, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, config, anchor=0)
         assert shape_changes(distance, free, 0, extent, config, still=np.ones(12, bool)) == deforming, distance
+    # ... or lost it on frames 4-9 and put it 10 cm away: the anchor pose still explains them
+    far = poses.copy()
+    far[4:10, 0, 3] += 0.085
+    for config, deforming in ((MotionConfig(), False), (MotionConfig(anchor_fit_radius=0.03), True)):
+        distance, free, _ = rigid_fit_residual(seq, camera, masks, verts, faces, far, config, anchor=0)
+        assert shape_changes(distance, free, 0, extent, config, still=np.ones(12, bool)) == deforming, distance
     # a squash in place is not explained by the anchor pose either: it stays deformable
     seq, camera, masks, verts, faces, centre = _ball_video(12, 0.25)
     residual = rigid_fit_residual(seq, camera, masks, verts, faces, poses, anchor=0)

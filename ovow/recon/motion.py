@@ -84,8 +84,11 @@ class MotionConfig:
     #: m; frames whose tracked centre is within this of the anchor's are also fitted at the anchor pose and the
     #: better fit counts: a static object's tracked pose can slide 1-2 cm along a symmetric or partly seen
     #: surface under an orbiting camera (seed 5's cone: a 15 mm rise at the tracked pose, 1 mm at the anchor
-    #: pose), while a deforming object fits neither. 0 uses the tracked pose only
-    anchor_fit_radius: float = 0.03
+    #: pose), while a deforming object fits neither. Or jump: the same cone's tracked pose, with a mesh
+    #: bounded by its seen surface's hull, left it by 14 cm on some frames (the anchor pose fitted them within
+    #: 1.5 mm) and it was taken for deformable at 3 cm (session 22). None tries every frame; 0 uses the
+    #: tracked pose only
+    anchor_fit_radius: float | None = None
     #: px; free space is counted this far inside the posed mesh's silhouette only: a pixel of pose or mask
     #: error along the outline of a thin object (a 2 cm bar) is already ~5 % of its pixels, while a
     #: compressed sponge or a bent slab frees whole regions. 0 counts the outline too
@@ -233,8 +236,8 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
 
     Only the surface the anchor frame saw counts (``facing_cos``): the mesh is built from
     that view, and what it guessed of the other sides is no evidence when they come into
-    view. Frames near the anchor are also fitted at the anchor pose (``anchor_fit_radius``),
-    so a tracked pose that slid on a still object does not read as a shape change.
+    view. Frames are also fitted at the anchor pose (those within ``anchor_fit_radius`` of it;
+    all by default), so a tracked pose that slid or jumped on a still object does not read as a shape change.
 
     Parameters
     ----------
@@ -278,7 +281,8 @@ def rigid_fit_residual(seq, camera, masks: np.ndarray, vertices: np.ndarray, fac
         fitted = view
         distance[t], free[t] = _fit(scene, view[0], masks[t], camera.K[t], camera.camera_to_world(t), poses[t],
                                     vertices, eye_anchor, config, np.random.default_rng((0, t)))
-    near = np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.anchor_fit_radius
+    near = np.ones(T, bool) if config.anchor_fit_radius is None else \
+        np.linalg.norm(poses[:, :3, 3] - poses[anchor, :3, 3], axis=1) <= config.anchor_fit_radius
     near[anchor] = False
     # the anchor pose is tried only where the tracked one leaves a rise the tight thresholds would count (a
     # rigid object fitting well at its tracked pose does not need it: one fit per frame), and it replaces
