@@ -35,7 +35,6 @@ def raycasting_scene(triangles: Iterable[tuple[np.ndarray, np.ndarray]], feature
     return o3d, scene
 
 
-
 @dataclass(frozen=True, eq=False)
 class SurfaceSamples:
     """Points on a mesh surface kept as (face, barycentric) so they follow a deforming mesh."""

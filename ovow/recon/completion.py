@@ -129,32 +129,35 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
     probe_h = h_pts[rng.choice(len(h_pts), min(len(h_pts), 4000), replace=False)]
     probe_s = surface_pts[rng.choice(len(surface_pts), min(len(surface_pts), 1000), replace=False)]
     axis = _half_turn_axis(grid, tolerant, probe_s, probe_h, up, config.symmetry_slack)
-    turn = axis
-    if also_seen is not None and len(also_seen):
-        # the half turn's axis is placed with what the other views saw too; the revolution test keeps the
-        # anchor's: a thin wall turned about an axis 2 mm off leaves H (a pipe: 1.4 % -> 11.5 %)
-        extra = also_seen[rng.choice(len(also_seen), min(len(also_seen), 1000), replace=False)]
-        turn = _half_turn_axis(grid, tolerant, np.concatenate([probe_s, extra]), probe_h, up, config.symmetry_slack)
-    keep = _half_turn_kept(grid, occ, turn, up)
-    mirror = turn
     hollow = np.zeros_like(occ)
     # a vertical axis is only known with a support; without one "up" is a camera guess
-    if config.revolution_completion and support_d is not None:
+    tested = config.revolution_completion and support_d is not None
+    revolves = False
+    if tested:
         # space another object hides is not seen free: it does not empty a ring, nor count against a lying axis
         # (a box in front of a dumbbell's bar)
         not_free = tolerant if unknown is None else tolerant | unknown
         violation, appendage, left_out = _revolution_violation(grid, tolerant, probe_s, axis, up, config)
         log.debug("revolution test: %.1f %% of the rotated surface leaves H (appendage %.1f %% of it, %s)",
                   100 * violation, 100 * appendage, "left out" if left_out else "counted")
-        if violation <= config.revolution_max_violation:
-            if eye is not None:
-                axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
-            keep = _half_turn_kept(grid, occ, axis, up)
-            revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
-                                         config, surface_pts, eye)
-            keep &= revolved
-            mirror = None
-        elif config.lying_revolution:
+        revolves = violation <= config.revolution_max_violation
+    if revolves:
+        if eye is not None:
+            axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)
+        revolved, hollow = _revolved(grid, occ, not_free, tsdf, observed, foreign, axis, up, support_d,
+                                     config, surface_pts, eye)
+        keep = _half_turn_kept(grid, occ, axis, up) & revolved
+        mirror = None
+    else:
+        if also_seen is not None and len(also_seen):
+            # the half turn's axis is placed with what the other views saw too; the revolution test keeps the
+            # anchor's: a thin wall turned about an axis 2 mm off leaves H (a pipe: 1.4 % -> 11.5 %)
+            extra = also_seen[rng.choice(len(also_seen), min(len(also_seen), 1000), replace=False)]
+            axis = _half_turn_axis(grid, tolerant, np.concatenate([probe_s, extra]), probe_h, up,
+                                   config.symmetry_slack)
+        keep = _half_turn_kept(grid, occ, axis, up)
+        mirror = axis
+        if tested and config.lying_revolution:
             lying = _lying_axis(grid, not_free, probe_s, up, support_d, config)
             if lying is not None:
                 keep &= _lying_kept(grid, not_free, *lying, up, support_d, config, surface_pts, eye)

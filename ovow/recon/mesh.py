@@ -531,13 +531,7 @@ def _fuse_and_carve(grid: _Grid, seq, camera, masks, core, anchor, views, ref_to
     # voxels carved far in front of a surface are settled; later views skip them (most of the grid)
     active = np.arange(len(cand))
     for t in [anchor, *views]:
-        depth = seq[t].depth
-        rows, cols, z = project(transform(pts[active], ref_to_cam[t]), camera.K[t])
-        vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
-        d = np.zeros(len(active), np.float32)
-        d[vis] = depth[rows[vis], cols[vis]]
-        m = np.zeros(len(active), bool)
-        m[vis] = core[t][rows[vis], cols[vis]]
+        z, d, m = _in_view(pts[active], seq, camera, core, ref_to_cam, t)
         valid = d > 0  # 0 = no reading: says nothing about free space
         sdf = d - z
         # free space: the camera saw a surface behind this voxel
@@ -573,16 +567,23 @@ def _seen_in_views(points: np.ndarray, which: np.ndarray, seq, camera, core, vie
     idx = np.flatnonzero(which)
     hit = np.zeros(len(idx), bool)
     for t in views:
-        rows, cols, z = project(transform(points[idx], ref_to_cam[t]), camera.K[t])
-        vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
-        d = np.zeros(len(idx), np.float32)
-        d[vis] = seq[t].depth[rows[vis], cols[vis]]
-        m = np.zeros(len(idx), bool)
-        m[vis] = core[t][rows[vis], cols[vis]]
+        z, d, m = _in_view(points[idx], seq, camera, core, ref_to_cam, t)
         hit |= m & (d > 0) & (z >= d - margin) & (z <= d + reach)
     out = np.zeros(len(which), bool)
     out[idx[hit]] = True
     return out
+
+
+def _in_view(points: np.ndarray, seq, camera, core, ref_to_cam, t: int):
+    """Fusion-frame ``points`` (N, 3) seen from frame ``t``: their depth ``z`` (N,), the measured depth at their
+    pixel (N,) float32 (0: no reading, or outside the image) and whether the object's mask holds it (N,) bool."""
+    rows, cols, z = project(transform(points, ref_to_cam[t]), camera.K[t])
+    vis = (z > 0) & (rows >= 0) & (rows < camera.height) & (cols >= 0) & (cols < camera.width)
+    d = np.zeros(len(points), np.float32)
+    d[vis] = seq[t].depth[rows[vis], cols[vis]]
+    m = np.zeros(len(points), bool)
+    m[vis] = core[t][rows[vis], cols[vis]]
+    return z, d, m
 
 
 def _seen_only_in_views(seq, camera, core, views, ref_to_cam, anchor_pts: np.ndarray, voxel: float,
