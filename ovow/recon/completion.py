@@ -141,6 +141,15 @@ def complete(grid, occ: np.ndarray, tsdf: np.ndarray, observed: np.ndarray, fore
         log.debug("revolution test: %.1f %% of the rotated surface leaves H (appendage %.1f %% of it, %s)",
                   100 * violation, 100 * appendage, "left out" if left_out else "counted")
         revolves = violation <= config.revolution_max_violation
+        if not revolves and config.revolution_behind_others and unknown is not None and unknown.any():
+            # H ends at our mask's outline, but a neighbour in front can hide a side of us beyond it (a bowl
+            # whose right half a vase hides): turned into that space the seen surface is not seen free
+            hidden_axis = _half_turn_axis(grid, not_free, probe_s, probe_h, up, config.symmetry_slack)
+            hidden_violation = _revolution_violation(grid, not_free, probe_s, hidden_axis, up, config)[0]
+            log.debug("revolution test with the space others hide: %.1f %% leaves it", 100 * hidden_violation)
+            if hidden_violation <= config.revolution_max_violation:
+                revolves, axis = True, hidden_axis
+                occ, foreign = occ | unknown, foreign | unknown
     if revolves:
         if eye is not None:
             axis = _revolution_axis(surface_pts, up, axis, eye, grid.voxel)

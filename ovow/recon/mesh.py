@@ -116,6 +116,10 @@ class MeshConfig:
     #: revolution is used when the rotated observed surface leaves H at most this often (measured:
     #: revolved shapes 0-3 %; boxes, books, trays, brackets, dumbbells 27-88 %)
     revolution_max_violation: float = 0.1
+    #: ... and an object that fails it is tested again with the space other objects hide counted as not seen
+    #: free (about an axis placed the same way): when it passes, its rings may reach into that space (a bowl
+    #: whose side a vase in front hides, beyond the bowl's mask)
+    revolution_behind_others: bool = True
     #: ... leaving out surface that leaves H at most test angles, a quarter turn among them (a mug's handle: 8-9 %
     #: of the seen surface), when it is at most this share of it: the body of a mug with its handle in view is a
     #: surface of revolution (12 % violation with the handle, 5-6 % without). A square box's corners fail at the
