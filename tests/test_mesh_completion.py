@@ -375,25 +375,35 @@ def test_a_square_tile_is_not_taken_for_a_mug(yaw):
     assert np.array_equal(mesh.faces, plain.faces) and np.allclose(mesh.vertices, plain.vertices)
 
 
-def test_a_bowls_side_hidden_beyond_its_outline_is_revolved_into_the_space_the_neighbour_hides():
-    """A box in front of a bowl hides the bowl's side beyond the outline of the bowl's mask, so the hidden space
-    the bowl's mask frustum admits ends short of the bowl: turned into the rest of it, the seen surface leaves H
-    and the bowl failed the revolution test (80 % off on suite 4d seed 8's bowl, GT masks). Counting the space
-    the box hides as not seen free, the bowl revolves and its rings reach behind the box."""
+@pytest.mark.parametrize("shape, box_y, target_z, at_least, measured", [
+    ("bowl", -0.03, 0.03, 0.6, "0.66 against 0.40"),
+    ("can", -0.02, 0.05, 0.9, "0.94 against 0.66"),
+])
+def test_a_side_hidden_beyond_the_outline_is_revolved_into_the_space_the_neighbour_hides(shape, box_y, target_z,
+                                                                                         at_least, measured):
+    """A box in front hides a side of a bowl (a can) beyond the outline of its mask, so the hidden space the mask
+    frustum admits ends short of the object: turned into the rest of it, the seen surface leaves H and the object
+    failed the revolution test (80 % off on suite 4d seed 8's bowl, GT masks). Counting the space the box hides
+    as not seen free, it revolves, and its rings reach behind the box."""
+    import manifold3d
+
     from ovow.synth.assets import _bowl
 
-    m = _bowl(np.random.default_rng(1))
-    bowl = Mesh(np.asarray(m.vertices), np.asarray(m.faces))
-    box = _box([0.04, 0.06, 0.12])
-    box = Mesh(box.vertices + [0.1, -0.03, 0.0], box.faces)
-    camera = _camera(target=(0.0, 0.0, 0.03), distance=0.5, elevation=35.0, azimuth=0.0)
-    seq, masks = _view([bowl, box], camera)
+    if shape == "bowl":
+        m = _bowl(np.random.default_rng(1))
+        truth = Mesh(np.asarray(m.vertices), np.asarray(m.faces))
+    else:
+        truth = _solid(manifold3d.Manifold.cylinder(0.1, 0.04, -1.0, 64))
+    box = _box([0.04, 0.06, 0.14 if shape == "can" else 0.12])
+    box = Mesh(box.vertices + [0.09 if shape == "can" else 0.1, box_y, 0.0], box.faces)
+    camera = _camera(target=(0.0, 0.0, target_z), distance=0.5, elevation=35.0, azimuth=0.0)
+    seq, masks = _view([truth, box], camera)
     mesh, pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), others=masks(1))
     plain, plain_pose = reconstruct_mesh(seq, camera, masks(0), 0, support=Ground(), others=masks(1),
                                          config=MeshConfig(revolution_behind_others=False))
     assert mesh.watertight
-    iou, iou_plain = _iou(mesh, pose, bowl), _iou(plain, plain_pose, bowl)
-    assert iou > 0.6 and iou > iou_plain + 0.2, (iou, iou_plain)  # measured 0.66 against 0.40
+    iou, iou_plain = _iou(mesh, pose, truth), _iou(plain, plain_pose, truth)
+    assert iou > at_least and iou > iou_plain + 0.2, (iou, iou_plain, measured)
 
 
 def _outside(mesh: Mesh, pose, truth: Mesh) -> float:
