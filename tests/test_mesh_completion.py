@@ -406,6 +406,28 @@ def test_a_side_hidden_beyond_the_outline_is_revolved_into_the_space_the_neighbo
     assert iou > at_least and iou > iou_plain + 0.2, (iou, iou_plain, measured)
 
 
+def test_the_revolution_axis_is_fitted_to_the_rim_of_a_top_face(monkeypatch):
+    """Where a neighbour hides most of a can's wall, each height slab shows a short arc of it, and the top slab is
+    mostly the can's top face: points at every radius, through which a circle fits about as well anywhere. Fitted
+    to all of them, the axis came out 5.8 mm off here (suite 4d seed 3's can: 5.6 mm); to the top slab's outside,
+    1.0 mm."""
+    import ovow.recon.completion as completion
+
+    rng = np.random.default_rng(0)
+    radius, voxel = 0.04, 0.002
+    turn, height = rng.uniform(-np.radians(15), np.radians(15), 900), rng.uniform(0.0, 0.085, 900)
+    wall = np.stack([radius * np.cos(turn), radius * np.sin(turn), height], 1) + rng.normal(0, 0.001, (900, 3))
+    r, t = radius * np.sqrt(rng.uniform(0, 1, 1700)), rng.uniform(-np.pi / 2, np.pi / 2, 1700)
+    top = np.stack([r * np.cos(t), r * np.sin(t), np.full(1700, 0.1)], 1) + rng.normal(0, 0.002, (1700, 3))
+    points, up, eye = np.concatenate([wall, top]), np.array([0.0, 0.0, 1.0]), np.array([1.2, 0.0, 0.6])
+    start = np.array([0.0013, 0.0, 0.0])  # the half-turn search's axis, 1.3 mm off
+    fitted = completion._revolution_axis(points, up, start, eye, voxel)
+    monkeypatch.setattr(completion, "_TOP_RIM_VOXELS", np.inf)
+    everything = completion._revolution_axis(points, up, start, eye, voxel)
+    off, off_all = np.linalg.norm(fitted[:2]), np.linalg.norm(everything[:2])
+    assert off < 0.0015 < 0.004 < off_all, (off, off_all)
+
+
 def _outside(mesh: Mesh, pose, truth: Mesh) -> float:
     """m^3 of the mesh (posed) outside ``truth`` (at identity)."""
     import manifold3d

@@ -65,6 +65,8 @@ log = logging.getLogger("ovow.recon")
 
 #: rotations (degrees) at which the observed surface is tested for revolution symmetry
 _REVOLUTION_TEST_ANGLES = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+#: voxels: the revolution axis is fitted to the top slab's points within this of its outermost radius
+_TOP_RIM_VOXELS = 2.5
 #: a surface point whose turned copies leave ``H`` at this many of the test angles, a quarter turn among them, is off
 #: every ring (a handle)
 _APPENDAGE_ANGLES = 4
@@ -326,6 +328,12 @@ def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye:
     # each slab starts at its outermost radius: the outside wall (a cup's inside, a can's top are nearer)
     r0 = np.array([np.percentile(np.linalg.norm(uv[slab == k], axis=1), 95) if (slab == k).any() else 0.0
                    for k in range(_REVOLUTION_SLABS)])
+    # the top slab of a body seen from above is mostly its top face, points at every radius that a circle fits about
+    # as well anywhere: only its outside takes part (suite 4d seed 3's can: 1,710 of 2,572 points, the arcs of its
+    # wall short where a neighbour hides it, the axis 5.6 mm off). Lower slabs keep theirs: a mug's handle is the
+    # outermost part of its slabs, and its body is what they fit
+    top_face = (slab == _REVOLUTION_SLABS - 1) & (np.linalg.norm(uv, axis=1) < r0[-1] - _TOP_RIM_VOXELS * voxel)
+    uv, slab = uv[~top_face], slab[~top_face]
 
     def residuals(x, uv, slab):
         return np.linalg.norm(uv - x[:2], axis=1) - x[2:][slab]
