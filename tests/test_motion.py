@@ -156,7 +156,7 @@ def test_a_still_object_whose_tracked_pose_slid_is_not_deformable():
     for config, deforming in ((MotionConfig(), False), (MotionConfig(anchor_fit_radius=0.0), True)):
         distance, free, _ = rigid_fit_residual(seq, camera, masks, verts, faces, poses, config, anchor=0)
         assert shape_changes(distance, free, 0, extent, config, still=np.ones(12, bool)) == deforming, distance
-    # ... or lost it on frames 4-9 and put it 10 cm away: the anchor pose still explains them
+    # ... or lost it on frames 4-9 and put it 8.5 cm away: the anchor pose still explains them
     far = poses.copy()
     far[4:10, 0, 3] += 0.085
     for config, deforming in ((MotionConfig(), False), (MotionConfig(anchor_fit_radius=0.03), True)):

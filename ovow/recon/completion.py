@@ -20,7 +20,10 @@ objects resting on a support remove them, each only where the seen surface agree
    it does (``revolution_max_violation``), a voxel stays only when its ring about the axis is in
    ``H``: free space seen on part of a ring (``revolution_free_fraction``: the inside of a cup's
    far wall) empties the whole ring. A seen appendage that leaves ``H`` at most angles (a mug's
-   handle, ``revolution_max_appendage``) is left out of the test; the band keeps it.
+   handle, ``revolution_max_appendage``) is left out of the test; the band keeps it. An object that
+   fails is tested again with the space a nearer object hides beyond its mask's outline counted as not
+   seen free (``revolution_behind_others``: a bowl whose side a vase hides); when it passes, its rings
+   may reach into that space.
    In the ``(radius, height)`` profile, free space seen inside a wall (a cavity opening: the
    profile has seen wall further out at that height) is continued downwards through the part
    no view could see -- the cup's interior hidden behind its near wall -- down to the first
@@ -305,8 +308,9 @@ def _revolution_axis(points: np.ndarray, up: np.ndarray, start: np.ndarray, eye:
     revolved hidden side doubles the error (its wall lands twice as far off). Here the seen surface
     on the camera's side of the axis (``eye``: the far wall's inside, seen through an opening, and
     the near outside fit one circle of a middle radius 2.5 mm off) is cut into height slabs, each a
-    circle of its own radius about one shared axis, fitted robustly (a can's top face in the top
-    slab). Returns ``start`` when the fit is not constrained (too few points, a far move).
+    circle of its own radius about one shared axis, fitted robustly; the top slab's points well inside
+    its outermost radius (a can's top face) are left out. Returns ``start`` when the fit is not
+    constrained (too few points, a far move).
     """
     from scipy.optimize import least_squares
 
